@@ -1,0 +1,99 @@
+"""KITTI 3D boxes in rect coordinates: corners, centres, yaw and alpha, points inside.
+
+KITTI's conventions, written once here:
+- location (x, y, z) is the centre of the box's bottom face in rect coordinates (y points down);
+  the box spans [y - h, y] vertically, so its 3D centre is (x, y - h/2, z).
+- dimensions are (h, w, l); at rotation_y = 0 the length l lies along +x and the width w along z.
+- rotation_y is the heading about the rect y axis, wrapped to [-pi, pi).
+- alpha = rotation_y - atan2(x, z) is the observation angle, wrapped to [-pi, pi).
+
+Corner order (8 corners, index: object-frame sign of (x, y, z) with y in {0 = bottom, -h = top}):
+0 (+l/2, 0, +w/2), 1 (+l/2, 0, -w/2), 2 (-l/2, 0, -w/2), 3 (-l/2, 0, +w/2), then 4..7 the same
+on the top face (y = -h), as in the KITTI devkit.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_CORNER_X = np.array([1, 1, -1, -1, 1, 1, -1, -1], dtype=np.float64) / 2  # times l
+_CORNER_Y = np.array([0, 0, 0, 0, -1, -1, -1, -1], dtype=np.float64)  # times h
+_CORNER_Z = np.array([1, -1, -1, 1, 1, -1, -1, 1], dtype=np.float64) / 2  # times w
+
+
+def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
+    """angle (...) rad -> (...) float64 rad in [-pi, pi)."""
+    return (np.asarray(angle, dtype=np.float64) + np.pi) % (2 * np.pi) - np.pi
+
+
+def alpha_from_rotation_y(rotation_y: np.ndarray, location: np.ndarray) -> np.ndarray:
+    """rotation_y (N,) rad, location (N, 3) rect m -> alpha (N,) rad, the observation angle."""
+    location = np.asarray(location, dtype=np.float64)
+    return wrap_angle(rotation_y - np.arctan2(location[..., 0], location[..., 2]))
+
+
+def rotation_y_from_alpha(alpha: np.ndarray, location: np.ndarray) -> np.ndarray:
+    """alpha (N,) rad, location (N, 3) rect m -> rotation_y (N,) rad (inverse of the above)."""
+    location = np.asarray(location, dtype=np.float64)
+    return wrap_angle(alpha + np.arctan2(location[..., 0], location[..., 2]))
+
+
+def box_centers(dimensions: np.ndarray, location: np.ndarray) -> np.ndarray:
+    """dimensions (N, 3) (h, w, l) m, location (N, 3) bottom centre rect m -> (N, 3) 3D centres."""
+    centers = np.array(location, dtype=np.float64, copy=True)
+    centers[..., 1] -= np.asarray(dimensions, dtype=np.float64)[..., 0] / 2
+    return centers
+
+
+def _yaw_rotations(rotation_y: np.ndarray) -> np.ndarray:
+    """rotation_y (N,) rad -> (N, 3, 3) rotations about rect y, object frame to rect."""
+    c, s = np.cos(rotation_y), np.sin(rotation_y)
+    zero, one = np.zeros_like(c), np.ones_like(c)
+    return np.stack(
+        [np.stack([c, zero, s], -1), np.stack([zero, one, zero], -1), np.stack([-s, zero, c], -1)],
+        axis=-2,
+    )
+
+
+def box_corners(dimensions: np.ndarray, location: np.ndarray, rotation_y: np.ndarray) -> np.ndarray:
+    """dimensions (N, 3) (h, w, l) m, location (N, 3) rect m, rotation_y (N,) rad
+    -> (N, 8, 3) float64 corners in rect m, in the order given in the module docstring."""
+    dimensions = np.asarray(dimensions, dtype=np.float64).reshape(-1, 3)
+    location = np.asarray(location, dtype=np.float64).reshape(-1, 3)
+    rotation_y = np.asarray(rotation_y, dtype=np.float64).reshape(-1)
+    h, w, length = dimensions[:, 0:1], dimensions[:, 1:2], dimensions[:, 2:3]
+    local = np.stack([length * _CORNER_X, h * _CORNER_Y, w * _CORNER_Z], axis=-1)  # (N, 8, 3)
+    return np.einsum("nij,nkj->nki", _yaw_rotations(rotation_y), local) + location[:, None, :]
+
+
+def points_in_boxes(
+    points: np.ndarray, dimensions: np.ndarray, location: np.ndarray, rotation_y: np.ndarray
+) -> np.ndarray:
+    """points (M, 3) rect m; boxes as in box_corners -> (N, M) bool, point inside box (closed).
+
+    Points are turned into each box's own frame (x along l, y down from the bottom face, z along
+    w), where the box is the axis-aligned [-l/2, l/2] x [-h, 0] x [-w/2, w/2]. A loop over boxes
+    (a frame has tens) with a cheap bird's-eye radius test first keeps this linear in M.
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    dimensions = np.asarray(dimensions, dtype=np.float64).reshape(-1, 3)
+    location = np.asarray(location, dtype=np.float64).reshape(-1, 3)
+    rotation_y = np.asarray(rotation_y, dtype=np.float64).reshape(-1)
+    inside = np.zeros((len(dimensions), len(points)), dtype=bool)
+    for n, ((h, w, length), origin, yaw) in enumerate(zip(dimensions, location, rotation_y)):
+        offset_x = points[:, 0] - origin[0]
+        offset_z = points[:, 2] - origin[2]
+        near = np.flatnonzero(offset_x**2 + offset_z**2 <= (length**2 + w**2) / 4)
+        c, s = np.cos(yaw), np.sin(yaw)
+        # local = R^T (p - origin) for the rotation about y of box_corners.
+        local_x = c * offset_x[near] - s * offset_z[near]
+        local_z = s * offset_x[near] + c * offset_z[near]
+        local_y = points[near, 1] - origin[1]
+        hit = (
+            (np.abs(local_x) <= length / 2)
+            & (local_y <= 0)
+            & (local_y >= -h)
+            & (np.abs(local_z) <= w / 2)
+        )
+        inside[n, near[hit]] = True
+    return inside

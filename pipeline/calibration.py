@@ -1,0 +1,202 @@
+"""KITTI calibration of one frame: parsing, validation, projection and the (u, v, d) camera.
+
+Coordinate frames (right-handed, metres unless stated):
+- velodyne: x forward, y left, z up, origin at the LiDAR.
+- rect: rectified camera 0, x right, y down, z forward. KITTI labels live here, not in camera 2.
+- image 2 / image 3: pixels of the left / right colour camera, u right, v down, pixel centres
+  at integer coordinates (0-based).
+- (u, v, d): u and v in image 2, disparity d = u_left - u_right in pixels, from P2 and P3.
+
+A rect point X projects as x = P2 @ [X, 1]; a LiDAR point as P2 @ R0_rect(4x4) @ Tr_velo_to_cam(4x4).
+The baseline is (P2[0,3] - P3[0,3]) / P2[0,0] (0.5327 m on the 2011_09_26 calibration), never a
+hard-coded 0.54 m.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import InputError
+
+#: Every key of a KITTI object calibration file, with the shape of its matrix.
+CALIBRATION_SHAPES: dict[str, tuple[int, int]] = {
+    "P0": (3, 4),
+    "P1": (3, 4),
+    "P2": (3, 4),
+    "P3": (3, 4),
+    "R0_rect": (3, 3),
+    "Tr_velo_to_cam": (3, 4),
+    "Tr_imu_to_velo": (3, 4),
+}
+
+
+def _homogeneous(matrix: np.ndarray) -> np.ndarray:
+    """(3, 3) or (3, 4) -> (4, 4) float64, padded with the identity's last row and column."""
+    out = np.eye(4)
+    out[: matrix.shape[0], : matrix.shape[1]] = matrix
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class Calibration:
+    """The calibration of one KITTI frame; matrices are float64 with the shapes above."""
+
+    P0: np.ndarray
+    P1: np.ndarray
+    P2: np.ndarray
+    P3: np.ndarray
+    R0_rect: np.ndarray
+    Tr_velo_to_cam: np.ndarray
+    Tr_imu_to_velo: np.ndarray
+
+    # ----------------------------------------------------------------- reading and writing
+    @classmethod
+    def from_text(cls, text: str, path: str | Path = "<calibration>") -> Calibration:
+        """Parse the text of a KITTI calibration file; InputError names the file, line and key."""
+        values: dict[str, np.ndarray] = {}
+        for number, raw in enumerate(text.splitlines(), start=1):
+            line = raw.strip()
+            if not line:
+                continue
+            key, sep, rest = line.partition(":")
+            if not sep:
+                raise InputError(path, f"expected 'KEY: numbers', got {line[:40]!r}", number)
+            key = key.strip()
+            try:
+                numbers = np.array([float(x) for x in rest.split()], dtype=np.float64)
+            except ValueError:
+                raise InputError(path, f"{key} holds a value that is not a number", number) from None
+            if key in CALIBRATION_SHAPES:
+                shape = CALIBRATION_SHAPES[key]
+                if numbers.size != shape[0] * shape[1]:
+                    raise InputError(
+                        path,
+                        f"{key} has {numbers.size} numbers, expected {shape[0] * shape[1]}",
+                        number,
+                    )
+                if not np.all(np.isfinite(numbers)):
+                    raise InputError(path, f"{key} holds a non-finite number", number)
+                values[key] = numbers.reshape(shape)
+        missing = [key for key in CALIBRATION_SHAPES if key not in values]
+        if missing:
+            raise InputError(path, f"missing calibration key(s): {', '.join(missing)}")
+        calib = cls(**values)
+        calib._check_rectified(path)
+        return calib
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> Calibration:
+        """Read and validate a KITTI calibration file."""
+        try:
+            text = Path(path).read_text()
+        except FileNotFoundError:
+            raise InputError(path, "calibration file is missing") from None
+        except UnicodeDecodeError:
+            raise InputError(path, "calibration file is not text") from None
+        return cls.from_text(text, path)
+
+    def to_text(self) -> str:
+        """The KITTI calibration file text for this calibration (%.12e, lossless enough)."""
+        lines = []
+        for key in CALIBRATION_SHAPES:
+            flat = getattr(self, key).reshape(-1)
+            lines.append(f"{key}: " + " ".join(f"{x:.12e}" for x in flat))
+        return "\n".join(lines) + "\n"
+
+    def _check_rectified(self, path: str | Path) -> None:
+        """P2 and P3 must describe a rectified pair: same rows 1 and 2 up to translation."""
+        if self.P2[0, 0] <= 0 or self.P2[1, 1] <= 0:
+            raise InputError(path, "P2 has a non-positive focal length")
+        if not np.isclose(self.P2[0, 0], self.P3[0, 0], rtol=1e-6):
+            raise InputError(path, "P2 and P3 have different focal lengths: not a rectified pair")
+        if self.baseline <= 0:
+            raise InputError(path, f"baseline {self.baseline:.4f} m is not positive")
+
+    # ----------------------------------------------------------------- derived intrinsics
+    @property
+    def fu(self) -> float:
+        """Horizontal focal length of image 2, px."""
+        return float(self.P2[0, 0])
+
+    @property
+    def fv(self) -> float:
+        """Vertical focal length of image 2, px."""
+        return float(self.P2[1, 1])
+
+    @property
+    def cu(self) -> float:
+        """Principal point column of image 2, px."""
+        return float(self.P2[0, 2])
+
+    @property
+    def cv(self) -> float:
+        """Principal point row of image 2, px."""
+        return float(self.P2[1, 2])
+
+    @property
+    def baseline(self) -> float:
+        """Stereo baseline between cameras 2 and 3, m: (P2[0,3] - P3[0,3]) / P2[0,0]."""
+        return float((self.P2[0, 3] - self.P3[0, 3]) / self.P2[0, 0])
+
+    @property
+    def velo_to_rect(self) -> np.ndarray:
+        """(4, 4) float64 transform from velodyne to rect coordinates."""
+        return _homogeneous(self.R0_rect) @ _homogeneous(self.Tr_velo_to_cam)
+
+    # ----------------------------------------------------------------- transforms
+    def velo_points_to_rect(self, points: np.ndarray) -> np.ndarray:
+        """points (N, 3+) velodyne m -> (N, 3) float64 rect m (extra columns ignored)."""
+        transform = self.velo_to_rect
+        xyz = np.asarray(points[:, :3], dtype=np.float64)
+        return xyz @ transform[:3, :3].T + transform[:3, 3]
+
+    def rect_points_to_velo(self, rect: np.ndarray) -> np.ndarray:
+        """rect (N, 3) m -> (N, 3) float64 velodyne m (the inverse of velo_points_to_rect)."""
+        inverse = np.linalg.inv(self.velo_to_rect)
+        return np.asarray(rect, dtype=np.float64) @ inverse[:3, :3].T + inverse[:3, 3]
+
+    def project_rect_to_uvd(self, rect: np.ndarray) -> np.ndarray:
+        """rect (..., 3) m -> (..., 3) float64 (u px, v px, d px) in image 2; points need z > 0."""
+        rect = np.asarray(rect, dtype=np.float64)
+        u_left, v_left, _ = _project(self.P2, rect)
+        u_right, _, _ = _project(self.P3, rect)
+        return np.stack([u_left, v_left, u_left - u_right], axis=-1)
+
+    def uvd_to_rect(self, uvd: np.ndarray) -> np.ndarray:
+        """uvd (..., 3) (u px, v px, d px > 0) in image 2 -> (..., 3) float64 rect m.
+
+        The exact inverse of project_rect_to_uvd: each point solves the three linear equations
+        u*P2[2] - P2[0], v*P2[2] - P2[1] and (u - d)*P3[2] - P3[0] applied to [X, 1] = 0, so the
+        translation terms of P2 and P3 (camera 2's offset from camera 0) are honoured.
+        """
+        uvd = np.asarray(uvd, dtype=np.float64)
+        flat = uvd.reshape(-1, 3)
+        u, v, d = flat[:, 0:1], flat[:, 1:2], flat[:, 2:3]
+        rows = np.stack(
+            [
+                u * self.P2[2] - self.P2[0],
+                v * self.P2[2] - self.P2[1],
+                (u - d) * self.P3[2] - self.P3[0],
+            ],
+            axis=1,
+        )  # (N, 3, 4)
+        rect = np.linalg.solve(rows[:, :, :3], -rows[:, :, 3:4])[:, :, 0]
+        return rect.reshape(uvd.shape)
+
+    def depth_from_disparity(self, disparity: np.ndarray) -> np.ndarray:
+        """disparity (...) px > 0 -> (...) float64 rect depth z, m, f * baseline / d.
+
+        Exact for KITTI, whose P2 and P3 share the z row up to the tiny P[2,3] terms; uvd_to_rect
+        is the exact form when those matter.
+        """
+        return self.fu * self.baseline / np.asarray(disparity, dtype=np.float64)
+
+
+def _project(P: np.ndarray, rect: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """P (3, 4), rect (..., 3) m -> u (...), v (...) px and the homogeneous w (...)."""
+    image = rect @ P[:, :3].T + P[:, 3]
+    w = image[..., 2]
+    return image[..., 0] / w, image[..., 1] / w, w

@@ -1,0 +1,138 @@
+"""The pipeline's configuration: one frozen, typed object, hashed into every shard it shapes.
+
+Every number a stage uses lives here, named once. `config_hash` covers the whole object and the
+schema version, so shards made under another configuration are never taken for current ones.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass(frozen=True)
+class LidarConfig:
+    """LiDAR to sparse disparity."""
+
+    #: Points must lie further than this in front of the camera (rect z, m).
+    min_depth_m: float = 0.0
+    #: Drop points the LiDAR sees but the left camera cannot (background bleeding at edges).
+    filter_bleeding: bool = False
+    #: Half-size of the square window searched for a nearer surface, px.
+    bleeding_window_radius_px: int = 3
+    #: A point is bleeding when a point in the window has a disparity larger by more than both
+    #: this many pixels and this fraction of its own disparity.
+    bleeding_min_gap_px: float = 2.0
+    bleeding_min_gap_fraction: float = 0.15
+
+
+@dataclass(frozen=True)
+class ShardConfig:
+    """Shard files: a fixed list of frames each, in fixed-size row groups."""
+
+    frames_per_shard: int = 64
+    row_group_frames: int = 8
+    zstd_level: int = 1
+
+
+@dataclass(frozen=True)
+class VolumeGridConfig:
+    """The cost-volume grid on the full-resolution left image.
+
+    Voxel (k, j, i) stands for u = stride*i + (stride-1)/2, v = stride*j + (stride-1)/2 and
+    d = disparity_stride*k, the centre convention of a quarter-resolution PSMNet volume.
+    """
+
+    stride: int = 4
+    disparity_stride: int = 4
+    max_disparity: int = 192
+
+    @property
+    def num_disparities(self) -> int:
+        """D, the number of disparity levels (48 for 192 / 4)."""
+        return self.max_disparity // self.disparity_stride
+
+    def grid_shape(self, height: int, width: int) -> tuple[int, int, int]:
+        """(D, ceil(H/stride), ceil(W/stride)) for a full-resolution image of H x W px."""
+        return (
+            self.num_disparities,
+            math.ceil(height / self.stride),
+            math.ceil(width / self.stride),
+        )
+
+
+@dataclass(frozen=True)
+class AnchorTemplate:
+    """A metric anchor: a 3D box of one class, size (m) and yaw (rad) placed at every voxel."""
+
+    object_type: str
+    h: float
+    w: float
+    l: float  # noqa: E741 - KITTI's name for the length
+    rotation_y: float
+
+
+#: The KITTI training set's mean Car size, h w l in metres.
+KITTI_MEAN_CAR_HWL = (1.526, 1.629, 3.883)
+
+
+def _default_templates() -> tuple[AnchorTemplate, ...]:
+    h, w, length = KITTI_MEAN_CAR_HWL
+    return (
+        AnchorTemplate("Car", h, w, length, 0.0),
+        AnchorTemplate("Car", h, w, length, math.pi / 2),
+    )
+
+
+@dataclass(frozen=True)
+class AnchorConfig:
+    """Metric-driven anchors and 3D-RPN target assignment."""
+
+    templates: tuple[AnchorTemplate, ...] = field(default_factory=_default_templates)
+    positive_iou: float = 0.5
+    negative_iou: float = 0.35
+    #: Corners nearer than this in front of the camera put an object outside the volume, m.
+    min_corner_depth_m: float = 0.5
+    #: Classes whose anchors overlapping them are ignored rather than negative.
+    neutral_types: tuple[tuple[str, str], ...] = (("Car", "Van"), ("Pedestrian", "Person_sitting"))
+
+
+@dataclass(frozen=True)
+class OccupancyConfig:
+    """Occupancy RoIs: each object's (u, v, d) box split into R x R x R cells."""
+
+    resolution: int = 16
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Everything that shapes a shard's content."""
+
+    lidar: LidarConfig = field(default_factory=LidarConfig)
+    shards: ShardConfig = field(default_factory=ShardConfig)
+    grid: VolumeGridConfig = field(default_factory=VolumeGridConfig)
+    anchors: AnchorConfig = field(default_factory=AnchorConfig)
+    occupancy: OccupancyConfig = field(default_factory=OccupancyConfig)
+    #: Accept frames with no right image (right_png is then null) instead of refusing them.
+    allow_missing_right: bool = False
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready dict of every setting."""
+        return dataclasses.asdict(self)
+
+    def config_hash(self, schema_version: int) -> str:
+        """sha256 hex of the canonical JSON of this configuration and the schema version."""
+        payload = json.dumps(
+            {"config": self.to_dict(), "schema_version": schema_version},
+            sort_keys=True,
+            separators=(",", ":"),
+        )
+        return hashlib.sha256(payload.encode()).hexdigest()
+
+    def replace(self, **changes: Any) -> PipelineConfig:
+        """A copy with top-level fields replaced."""
+        return dataclasses.replace(self, **changes)
