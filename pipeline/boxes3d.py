@@ -80,7 +80,9 @@ def points_in_boxes(
     location = np.asarray(location, dtype=np.float64).reshape(-1, 3)
     rotation_y = np.asarray(rotation_y, dtype=np.float64).reshape(-1)
     inside = np.zeros((len(dimensions), len(points)), dtype=bool)
-    for n, ((h, w, length), origin, yaw) in enumerate(zip(dimensions, location, rotation_y)):
+    for n, ((h, w, length), origin, yaw) in enumerate(
+        zip(dimensions, location, rotation_y, strict=True)
+    ):
         offset_x = points[:, 0] - origin[0]
         offset_z = points[:, 2] - origin[2]
         near = np.flatnonzero(offset_x**2 + offset_z**2 <= (length**2 + w**2) / 4)

@@ -7,7 +7,8 @@ Coordinate frames (right-handed, metres unless stated):
   at integer coordinates (0-based).
 - (u, v, d): u and v in image 2, disparity d = u_left - u_right in pixels, from P2 and P3.
 
-A rect point X projects as x = P2 @ [X, 1]; a LiDAR point as P2 @ R0_rect(4x4) @ Tr_velo_to_cam(4x4).
+A rect point X projects as x = P2 @ [X, 1]; a LiDAR point as
+P2 @ R0_rect(4x4) @ Tr_velo_to_cam(4x4) @ [X, 1].
 The baseline is (P2[0,3] - P3[0,3]) / P2[0,0] (0.5327 m on the 2011_09_26 calibration), never a
 hard-coded 0.54 m.
 """
@@ -68,7 +69,9 @@ class Calibration:
             try:
                 numbers = np.array([float(x) for x in rest.split()], dtype=np.float64)
             except ValueError:
-                raise InputError(path, f"{key} holds a value that is not a number", number) from None
+                raise InputError(
+                    path, f"{key} holds a value that is not a number", number
+                ) from None
             if key in CALIBRATION_SHAPES:
                 shape = CALIBRATION_SHAPES[key]
                 if numbers.size != shape[0] * shape[1]:
@@ -152,6 +155,17 @@ class Calibration:
         transform = self.velo_to_rect
         xyz = np.asarray(points[:, :3], dtype=np.float64)
         return xyz @ transform[:3, :3].T + transform[:3, 3]
+
+    def velo_points_in_front(
+        self, points: np.ndarray, min_depth_m: float = 0.0
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """points (M, 3+) velodyne m -> rect (K, 3) float64 m and index (K,) int64 into points,
+        for the points with rect z > min_depth_m (the depth row alone is computed for all)."""
+        transform = self.velo_to_rect
+        xyz = np.asarray(points[:, :3], dtype=np.float64)
+        depth = xyz @ transform[2, :3] + transform[2, 3]
+        index = np.flatnonzero(depth > min_depth_m)
+        return xyz[index] @ transform[:3, :3].T + transform[:3, 3], index
 
     def rect_points_to_velo(self, rect: np.ndarray) -> np.ndarray:
         """rect (N, 3) m -> (N, 3) float64 velodyne m (the inverse of velo_points_to_rect)."""

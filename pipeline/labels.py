@@ -99,14 +99,18 @@ def parse_labels(text: str, path: str | Path = "<labels>") -> ObjectLabels:
             continue
         if len(fields) not in (_FIELDS_WITHOUT_SCORE, _FIELDS_WITH_SCORE):
             raise InputError(
-                path, f"label line has {len(fields)} fields, expected {_FIELDS_WITHOUT_SCORE}", number
+                path,
+                f"label line has {len(fields)} fields, expected {_FIELDS_WITHOUT_SCORE}",
+                number,
             )
         if fields[0] not in KITTI_TYPES:
             raise InputError(path, f"unknown object type {fields[0]!r}", number)
         try:
             values = [float(x) for x in fields[1:_FIELDS_WITHOUT_SCORE]]
         except ValueError:
-            raise InputError(path, "label line holds a field that is not a number", number) from None
+            raise InputError(
+                path, "label line holds a field that is not a number", number
+            ) from None
         if not np.all(np.isfinite(values)):
             raise InputError(path, "label line holds a non-finite number", number)
         lowest_occlusion = -1 if fields[0] == "DontCare" else 0

@@ -1,0 +1,41 @@
+# Entry points; `make help` lists them. Every target sets up .venv first when needed.
+PY      := .venv/bin/python
+OUT     ?= out
+DATA    ?=
+SHARDS  ?= $(OUT)/shards
+SYNTH_FRAMES ?= 32
+WORKERS ?=
+ALLOW_MISSING_RIGHT ?= 0
+FILTER_BLEEDING ?= 0
+
+RUN_FLAGS := $(if $(DATA),--data $(DATA),--synthetic-frames $(SYNTH_FRAMES)) \
+             $(if $(filter 1,$(ALLOW_MISSING_RIGHT)),--allow-missing-right) \
+             $(if $(filter 1,$(FILTER_BLEEDING)),--filter-bleeding)
+
+.PHONY: help setup stages test lint format clean
+
+help:
+	@echo "make stages [DATA=kitti_root] [OUT=out]   build training shards (synthetic set without DATA)"
+	@echo "make test                                 lint, format check and the test suite"
+
+setup: .venv/.installed
+
+.venv/.installed: requirements.txt scripts/setup.sh
+	bash scripts/setup.sh
+
+stages: setup
+	$(PY) -m pipeline run --out $(OUT) $(RUN_FLAGS)
+
+lint: setup
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
+
+format: setup
+	$(PY) -m ruff format .
+	$(PY) -m ruff check --fix .
+
+test: lint
+	$(PY) -m pytest
+
+clean:
+	rm -rf $(OUT) .pytest_cache .ruff_cache

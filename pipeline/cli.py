@@ -1,0 +1,110 @@
+"""The command line: `python -m pipeline {run,synth} ...` (see --help of each)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from pipeline.config import LidarConfig, PipelineConfig, ShardConfig
+from pipeline.errors import InputError
+from pipeline.kitti import discover_frames
+from pipeline.runner import run_stages
+
+log = logging.getLogger("pipeline")
+SYNTHETIC_FOLDER = "synthetic_kitti"
+EXIT_BAD_INPUT = 2
+
+
+def _config_from_args(args: argparse.Namespace) -> PipelineConfig:
+    defaults = PipelineConfig()
+    return defaults.replace(
+        lidar=LidarConfig(filter_bleeding=args.filter_bleeding),
+        shards=ShardConfig(
+            frames_per_shard=args.frames_per_shard, row_group_frames=args.row_group_frames
+        ),
+        allow_missing_right=args.allow_missing_right,
+    )
+
+
+def _generate(root: Path, frames: int, seed: int) -> None:
+    from pipeline.synthetic import generate_synthetic_kitti
+
+    summary = generate_synthetic_kitti(root, num_frames=frames, seed=seed)
+    log.info("synthetic KITTI: %s", summary)
+
+
+def command_run(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    if args.data is None:
+        data = out / SYNTHETIC_FOLDER
+        print(f"no DATA given: generating {args.synthetic_frames} synthetic KITTI frames in {data}")
+        _generate(data, args.synthetic_frames, args.seed)
+    else:
+        data = Path(args.data)
+    config = _config_from_args(args)
+    refs = discover_frames(data, tuple(args.split) if args.split else None)
+    summary = run_stages(refs, out, config)
+    print(f"stages done: {data} -> {out / 'shards'}")
+    for line in summary.lines():
+        print("  " + line)
+    return 0
+
+
+def command_synth(args: argparse.Namespace) -> int:
+    _generate(Path(args.out), args.frames, args.seed)
+    print(f"wrote {args.frames} synthetic KITTI frames to {args.out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m pipeline", description=__doc__)
+    parser.add_argument("-v", "--verbose", action="store_true", help="log every shard")
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    run = commands.add_parser("run", help="run every stage and write shards")
+    run.add_argument("--data", help="KITTI object dataset root (default: generate a synthetic one)")
+    run.add_argument("--out", required=True, help="output folder; shards go to OUT/shards")
+    run.add_argument("--split", action="append", help="split list to take (repeatable)")
+    run.add_argument(
+        "--allow-missing-right",
+        action="store_true",
+        help="accept frames without image_3 (right_png is then null)",
+    )
+    run.add_argument(
+        "--filter-bleeding",
+        action="store_true",
+        help="drop LiDAR points hidden from the camera at object edges",
+    )
+    run.add_argument("--frames-per-shard", type=int, default=ShardConfig.frames_per_shard)
+    run.add_argument("--row-group-frames", type=int, default=ShardConfig.row_group_frames)
+    run.add_argument(
+        "--synthetic-frames",
+        type=int,
+        default=32,
+        help="frames to generate when no --data is given",
+    )
+    run.add_argument("--seed", type=int, default=0, help="seed of the synthetic set")
+    run.set_defaults(handler=command_run)
+
+    synth = commands.add_parser("synth", help="generate a synthetic KITTI dataset")
+    synth.add_argument("--out", required=True)
+    synth.add_argument("--frames", type=int, default=32)
+    synth.add_argument("--seed", type=int, default=0)
+    synth.set_defaults(handler=command_synth)
+    return parser  # fmt: skip
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    try:
+        return args.handler(args)
+    except InputError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return EXIT_BAD_INPUT

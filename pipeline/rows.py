@@ -1,0 +1,77 @@
+"""Assemble one shard row from a frame and its stages' outputs (see pipeline.frame's contract)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from pipeline.frame import Frame
+
+OBJECT_PREFIX = "objects."
+IN_MEMORY_PREFIX = "_"
+
+
+def _plain(value: Any) -> Any:
+    """numpy scalars and arrays -> Python values pyarrow converts without guessing."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def label_objects(frame: Frame) -> list[dict[str, Any]]:
+    """The frame's label_2 objects as dicts of every field as written, in file order."""
+    labels = frame.labels
+    return [
+        {
+            "type": labels.type[n],
+            "truncated": float(labels.truncated[n]),
+            "occluded": int(labels.occluded[n]),
+            "alpha": float(labels.alpha[n]),
+            "bbox": labels.bbox[n].tolist(),
+            "dimensions": labels.dimensions[n].tolist(),
+            "location": labels.location[n].tolist(),
+            "rotation_y": float(labels.rotation_y[n]),
+        }
+        for n in range(len(labels))
+    ]
+
+
+def frame_row(frame: Frame, outputs: Mapping[str, Any]) -> dict[str, Any]:
+    """Frame + stage outputs -> a dict of shard columns (in-memory values left out)."""
+    calib = frame.calib
+    row: dict[str, Any] = {
+        "frame_id": frame.frame_id,
+        "split": frame.split,
+        "source": frame.source,
+        "left_png": frame.left_png,
+        "right_png": frame.right_png,
+        "width": frame.width,
+        "height": frame.height,
+        "P2": calib.P2.reshape(-1).tolist(),
+        "P3": calib.P3.reshape(-1).tolist(),
+        "R0_rect": calib.R0_rect.reshape(-1).tolist(),
+        "Tr_velo_to_cam": calib.Tr_velo_to_cam.reshape(-1).tolist(),
+        "fu": calib.fu,
+        "fv": calib.fv,
+        "cu": calib.cu,
+        "cv": calib.cv,
+        "baseline": calib.baseline,
+    }
+    objects = label_objects(frame)
+    for key, value in outputs.items():
+        if key.startswith(IN_MEMORY_PREFIX):
+            continue
+        if key.startswith(OBJECT_PREFIX):
+            name = key[len(OBJECT_PREFIX) :]
+            if len(value) != len(objects):
+                raise ValueError(f"stage output {key} has {len(value)} rows for {len(objects)}")
+            for obj, item in zip(objects, value, strict=True):
+                obj[name] = _plain(item)
+        else:
+            row[key] = _plain(value)
+    row["objects"] = objects
+    return row

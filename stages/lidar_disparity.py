@@ -1,0 +1,117 @@
+"""Stage: LiDAR points to a sparse disparity map of the left image, stored as KITTI stores it.
+
+Each velodyne point goes to rect coordinates (R0_rect @ Tr_velo_to_cam), is projected with P2 and
+P3, and its disparity is u_left - u_right of the two projections. A point is kept when it lies in
+front of the camera and its rounded pixel (nearest integer; pixel centres at integer coordinates;
+bounds checked after rounding) is inside the image. Where several points land on one pixel the
+nearest (largest disparity) wins, deterministically.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+from pipeline.calibration import Calibration
+from pipeline.config import LidarConfig, PipelineConfig
+from pipeline.frame import Frame
+from pipeline.png import DISPARITY_SCALE, MAX_STORABLE_DISPARITY, encode_disparity_png
+
+#: The smallest disparity a uint16 PNG keeps distinct from "no measurement", px.
+MIN_STORABLE_DISPARITY = 0.5 / DISPARITY_SCALE
+
+
+@dataclass(frozen=True, eq=False)
+class SparseDisparity:
+    """The sparse disparity of one frame and where its points came from."""
+
+    disparity: np.ndarray  # (H, W) float32 px, 0 = no measurement; quantised as stored (1/256 px)
+    num_in_image: int  # points in front of the camera whose rounded pixel lies in the image
+    num_unstorable: int  # of those, points whose disparity a uint16 PNG cannot hold
+    num_bleeding_removed: int  # pixels dropped by the bleeding filter (0 when it is off)
+
+
+def project_points_to_pixels(
+    points_velo: np.ndarray, calib: Calibration, width: int, height: int, min_depth_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """points (M, 3+) velodyne m -> flat pixel index (K,) int64 (v * W + u), disparity (K,) px.
+
+    Only points in front of the camera (z > min_depth_m) whose rounded pixel is inside the image.
+    """
+    rect, _ = calib.velo_points_in_front(points_velo, min_depth_m)
+    uvd = calib.project_rect_to_uvd(rect)
+    u = np.rint(uvd[:, 0]).astype(np.int64)
+    v = np.rint(uvd[:, 1]).astype(np.int64)
+    inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    return v[inside] * width + u[inside], uvd[inside, 2]
+
+
+def nearest_per_pixel(flat_index: np.ndarray, disparity: np.ndarray, size: int) -> np.ndarray:
+    """flat_index (K,), disparity (K,) px -> (size,) float64 map, the largest disparity per pixel.
+
+    Sorting by (pixel, -disparity) with a stable sort makes ties and input order irrelevant.
+    """
+    order = np.lexsort((-disparity, flat_index))
+    sorted_index = flat_index[order]
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = sorted_index[1:] != sorted_index[:-1]
+    out = np.zeros(size, dtype=np.float64)
+    out[sorted_index[first]] = disparity[order][first]
+    return out
+
+
+def bleeding_mask(disparity: np.ndarray, config: LidarConfig) -> np.ndarray:
+    """disparity (H, W) float32 px, 0 = none -> (H, W) bool, points likely hidden from the camera.
+
+    The LiDAR sits behind and above camera 0, so at object edges it sees background that the
+    camera cannot; such a point shows as a small disparity beside much larger ones. A point is
+    flagged when the largest disparity within the window exceeds its own by more than both the
+    absolute and the relative gap. True background just beside an edge is flagged too: that is
+    the filter's cost, reported by `make bench` and in the README.
+    """
+    size = 2 * config.bleeding_window_radius_px + 1
+    local_max = cv2.dilate(disparity, np.ones((size, size), np.uint8))
+    gap = local_max - disparity
+    threshold = np.maximum(config.bleeding_min_gap_px, config.bleeding_min_gap_fraction * disparity)
+    return (disparity > 0) & (gap > threshold)
+
+
+def lidar_to_sparse_disparity(
+    points_velo: np.ndarray, calib: Calibration, width: int, height: int, config: LidarConfig
+) -> SparseDisparity:
+    """points (M, 3+) velodyne m -> the frame's SparseDisparity (see its fields)."""
+    flat_index, disparity = project_points_to_pixels(
+        points_velo, calib, width, height, config.min_depth_m
+    )
+    storable = (disparity >= MIN_STORABLE_DISPARITY) & (disparity <= MAX_STORABLE_DISPARITY)
+    dense = nearest_per_pixel(flat_index[storable], disparity[storable], width * height)
+    quantised = (np.rint(dense * DISPARITY_SCALE) / DISPARITY_SCALE).astype(np.float32)
+    quantised = quantised.reshape(height, width)
+    removed = 0
+    if config.filter_bleeding:
+        bleeding = bleeding_mask(quantised, config)
+        removed = int(bleeding.sum())
+        quantised[bleeding] = 0
+    return SparseDisparity(
+        disparity=quantised,
+        num_in_image=int(len(flat_index)),
+        num_unstorable=int((~storable).sum()),
+        num_bleeding_removed=removed,
+    )
+
+
+def run(frame: Frame, config: PipelineConfig, upstream: Mapping[str, Any]) -> dict[str, Any]:
+    """Columns disparity_png, num_lidar_in_image, num_lidar_pixels; in memory _disparity."""
+    sparse = lidar_to_sparse_disparity(
+        frame.velodyne, frame.calib, frame.width, frame.height, config.lidar
+    )
+    return {
+        "disparity_png": encode_disparity_png(sparse.disparity),
+        "num_lidar_in_image": sparse.num_in_image,
+        "num_lidar_pixels": int(np.count_nonzero(sparse.disparity)),
+        "_disparity": sparse.disparity,
+    }

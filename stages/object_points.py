@@ -1,0 +1,42 @@
+"""Stage: per-object facts that need the LiDAR scan or the devkit's rules.
+
+- difficulty: 0 easy, 1 moderate, 2 hard, -1 in no level (pipeline.labels).
+- num_lidar_points: velodyne points inside the object's 3D box (pipeline.boxes3d), the whole
+  scan, not only points seen by the camera. DontCare rows have no 3D box and get -1.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from pipeline.boxes3d import points_in_boxes
+from pipeline.config import PipelineConfig
+from pipeline.frame import Frame
+
+DONT_CARE = "DontCare"
+NO_BOX = -1
+
+
+def count_points_in_boxes(frame: Frame) -> np.ndarray:
+    """(N,) int32 velodyne points inside each label object's 3D box; NO_BOX for DontCare."""
+    labels = frame.labels
+    counts = np.full(len(labels), NO_BOX, dtype=np.int32)
+    real = np.array([t != DONT_CARE for t in labels.type], dtype=bool)
+    if real.any():
+        rect = frame.calib.velo_points_to_rect(frame.velodyne)
+        inside = points_in_boxes(
+            rect, labels.dimensions[real], labels.location[real], labels.rotation_y[real]
+        )
+        counts[real] = inside.sum(axis=1)
+    return counts
+
+
+def run(frame: Frame, config: PipelineConfig, upstream: Mapping[str, Any]) -> dict[str, Any]:
+    """Per-object columns objects.difficulty and objects.num_lidar_points."""
+    return {
+        "objects.difficulty": frame.labels.difficulty(),
+        "objects.num_lidar_points": count_points_in_boxes(frame),
+    }
