@@ -201,10 +201,11 @@ class Calibration:
         return rect.reshape(uvd.shape)
 
     def depth_from_disparity(self, disparity: np.ndarray) -> np.ndarray:
-        """disparity (...) px > 0 -> (...) float64 rect depth z, m, f * baseline / d.
+        """disparity (...) px > 0 -> (...) float64 depth, m, the usual f * baseline / d.
 
-        Exact for KITTI, whose P2 and P3 share the z row up to the tiny P[2,3] terms; uvd_to_rect
-        is the exact form when those matter.
+        This is the depth the literature's metrics use. It is not exact: KITTI's P2 and P3 also
+        translate along z (P[2,3] of a few mm), which moves true depth by up to about 0.5 % near
+        the image edges; uvd_to_rect is the exact inverse where that matters (labels, anchors).
         """
         return self.fu * self.baseline / np.asarray(disparity, dtype=np.float64)
 

@@ -1,0 +1,19 @@
+"""Shared fixtures: the real KITTI sample frames in ../shared/kitti and a small synthetic set."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+SHARED_KITTI = PROJECT_ROOT.parent / "shared" / "kitti"
+KITTI_OBJECT = SHARED_KITTI / "object"
+
+
+@pytest.fixture(scope="session")
+def kitti_object() -> Path:
+    """The real KITTI object sample (training 000000-000002 without image_3, testing 000000)."""
+    if not KITTI_OBJECT.is_dir():
+        pytest.skip(f"real KITTI frames not found at {KITTI_OBJECT}")
+    return KITTI_OBJECT

@@ -1,0 +1,155 @@
+"""End to end on the real frames: shards readable with pyarrow, pandas and DuckDB, and exact."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import duckdb
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from pipeline.cli import main
+from pipeline.config import PipelineConfig, ShardConfig
+from pipeline.kitti import discover_frames
+from pipeline.labels import read_labels
+from pipeline.runner import run_stages
+from pipeline.shards import read_shard_metadata
+from schemas.frames import (
+    DESCRIPTION_KEY,
+    FRAME_COLUMNS,
+    OBJECT_FIELDS,
+    SCHEMA_VERSION,
+    frame_schema,
+)
+from schemas.markdown import MARKDOWN_PATH, render_markdown
+
+
+@pytest.fixture(scope="module")
+def real_shards(kitti_object: Path, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("real_shards")
+    config = PipelineConfig(allow_missing_right=True, shards=ShardConfig(2, 1))
+    summary = run_stages(discover_frames(kitti_object), out, config, progress=False)
+    assert (summary.frames, summary.shards) == (4, 3)
+    return out
+
+
+def _rows(out: Path) -> dict[str, dict]:
+    table = pq.ParquetDataset(sorted((out / "shards").rglob("*.parquet"))).read()
+    return {row["source"]: row for row in table.to_pylist()}
+
+
+def test_schema_matches_and_is_described(real_shards: Path) -> None:
+    files = sorted((real_shards / "shards").rglob("*.parquet"))
+    assert [f.relative_to(real_shards / "shards").as_posix() for f in files] == [
+        "testing/testing-00000.parquet",
+        "training/training-00000.parquet",
+        "training/training-00001.parquet",
+    ]
+    for path in files:
+        schema = pq.read_schema(path)
+        assert schema.equals(frame_schema(), check_metadata=False)
+        for column in FRAME_COLUMNS:
+            assert (
+                schema.field(column.name).metadata[DESCRIPTION_KEY] == column.description.encode()
+            )
+        meta = read_shard_metadata(path)
+        assert meta["schema_version"] == SCHEMA_VERSION
+        config = PipelineConfig(allow_missing_right=True, shards=ShardConfig(2, 1))
+        assert meta["config_hash"] == config.config_hash(SCHEMA_VERSION)
+        assert meta["config"]["shards"]["frames_per_shard"] == 2
+        # Fixed-size row groups: one frame each here.
+        parquet = pq.ParquetFile(path)
+        sizes = [parquet.metadata.row_group(i).num_rows for i in range(parquet.num_row_groups)]
+        assert all(size == 1 for size in sizes)
+    assert not [p for p in (real_shards / "shards").rglob(".*")]  # no temporaries left
+
+
+def test_markdown_is_in_sync() -> None:
+    assert MARKDOWN_PATH.read_text() == render_markdown()
+    for column in (*FRAME_COLUMNS, *OBJECT_FIELDS):
+        assert len(column.description) > 10
+
+
+def test_bytes_calibration_and_labels_round_trip(kitti_object: Path, real_shards: Path) -> None:
+    rows = _rows(real_shards)
+    assert set(rows) == {"training/000000", "training/000001", "training/000002", "testing/000000"}
+    for source, row in rows.items():
+        subset, frame_id = source.split("/")
+        folder = kitti_object / subset
+        assert row["left_png"] == (folder / "image_2" / f"{frame_id}.png").read_bytes()
+        right = folder / "image_3" / f"{frame_id}.png"
+        assert row["right_png"] == (right.read_bytes() if right.exists() else None)
+        text = (folder / "calib" / f"{frame_id}.txt").read_text()
+        p2 = [float(x) for x in text.splitlines()[2].split()[1:]]
+        assert row["P2"] == p2
+        assert row["baseline"] == pytest.approx((p2[3] - row["P3"][3]) / p2[0])
+        assert (row["fu"], row["cu"], row["cv"]) == (p2[0], p2[2], p2[6])
+        if subset == "testing":
+            assert row["objects"] == []
+            continue
+        labels = read_labels(folder / "label_2" / f"{frame_id}.txt")
+        lines = (folder / "label_2" / f"{frame_id}.txt").read_text().split("\n")
+        assert len(row["objects"]) == len(labels)
+        for n, obj in enumerate(row["objects"]):
+            fields = lines[n].split()
+            assert obj["type"] == fields[0]
+            written = [float(x) for x in fields[1:15]]
+            stored = [obj["truncated"], obj["occluded"], obj["alpha"], *obj["bbox"],
+                      *obj["dimensions"], *obj["location"], obj["rotation_y"]]  # fmt: skip
+            assert stored == written
+        assert [o["difficulty"] for o in row["objects"]] == labels.difficulty().tolist()
+
+
+def test_disparity_and_point_counts(real_shards: Path) -> None:
+    row = _rows(real_shards)["training/000002"]
+    assert (row["width"], row["height"]) == (1242, 375)
+    assert 15_000 < row["num_lidar_pixels"] <= row["num_lidar_in_image"] < 25_000
+    # The two objects of 000002 are near and well scanned.
+    counts = [o["num_lidar_points"] for o in row["objects"]]
+    assert all(c > 50 for c in counts)
+    assert _rows(real_shards)["training/000000"]["width"] == 1224
+
+
+def test_pandas_and_duckdb_read_shards(real_shards: Path) -> None:
+    pattern = str(real_shards / "shards" / "*" / "*.parquet")
+    cars = duckdb.sql(
+        f"SELECT frame_id, o.type, o.location[3] AS depth FROM read_parquet('{pattern}'), "
+        "UNNEST(objects) AS t(o) WHERE o.type = 'Car' ORDER BY depth"
+    ).fetchall()
+    assert [c[1] for c in cars] == ["Car"] * len(cars) and len(cars) >= 1
+    frame = pq.read_table(next((real_shards / "shards" / "training").glob("*.parquet"))).to_pandas()
+    assert np.isfinite(frame["baseline"]).all()
+
+
+def test_missing_right_image_is_refused_by_default(kitti_object: Path, tmp_path: Path) -> None:
+    with pytest.raises(Exception, match=r"image_3/000000\.png: right image is missing"):
+        run_stages(discover_frames(kitti_object, ("training",)), tmp_path, PipelineConfig())
+
+
+def test_cli_reports_bad_input_plainly(kitti_object: Path, tmp_path: Path, capsys) -> None:
+    assert main(["run", "--data", str(kitti_object), "--out", str(tmp_path)]) == 2
+    message = capsys.readouterr().err
+    assert "image_3/000000.png: right image is missing" in message
+    assert "Traceback" not in message
+
+
+def test_split_lists_choose_frames(kitti_object: Path, tmp_path: Path) -> None:
+    data = tmp_path / "kitti"
+    shutil.copytree(kitti_object, data)
+    (data / "ImageSets").mkdir()
+    (data / "ImageSets" / "train.txt").write_text("000002\n000000\n")
+    (data / "ImageSets" / "val.txt").write_text("000001\n")
+    refs = discover_frames(data)
+    assert [(r.split, r.frame_id) for r in refs] == [
+        ("train", "000000"), ("train", "000002"), ("val", "000001")
+    ]  # fmt: skip
+    out = tmp_path / "out"
+    assert main(["run", "--data", str(data), "--out", str(out), "--allow-missing-right"]) == 0
+    assert sorted(p.name for p in (out / "shards").rglob("*.parquet")) == [
+        "train-00000.parquet", "val-00000.parquet"
+    ]  # fmt: skip
+    meta = read_shard_metadata(out / "shards" / "val" / "val-00000.parquet")
+    assert json.dumps(meta["config"]).count("allow_missing_right") == 1
