@@ -9,13 +9,15 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from pipeline.config import LidarConfig, PipelineConfig, ShardConfig
+from pipeline.engine import EXECUTORS, RunOptions, run_pipeline
 from pipeline.errors import InputError
 from pipeline.kitti import discover_frames
-from pipeline.runner import run_stages
+from pipeline.manifest import QUARANTINE_NAME, RunLockError
 
 log = logging.getLogger("pipeline")
 SYNTHETIC_FOLDER = "synthetic_kitti"
 EXIT_BAD_INPUT = 2
+EXIT_QUARANTINED = 3
 
 
 def _config_from_args(args: argparse.Namespace) -> PipelineConfig:
@@ -46,10 +48,20 @@ def command_run(args: argparse.Namespace) -> int:
         data = Path(args.data)
     config = _config_from_args(args)
     refs = discover_frames(data, tuple(args.split) if args.split else None)
-    summary = run_stages(refs, out, config)
+    options = RunOptions(
+        executor=args.executor,
+        workers=args.workers,
+        ray_address=args.ray_address,
+        force=args.force,
+    )
+    summary = run_pipeline(refs, out, config, options)
     print(f"stages done: {data} -> {out / 'shards'}")
     for line in summary.lines():
         print("  " + line)
+    if summary.frames_quarantined:
+        print(f"  quarantined frames are listed with their reasons in {out / QUARANTINE_NAME}")
+        if not args.keep_going:
+            return EXIT_QUARANTINED
     return 0
 
 
@@ -87,6 +99,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="frames to generate when no --data is given",
     )
     run.add_argument("--seed", type=int, default=0, help="seed of the synthetic set")
+    run.add_argument("--workers", type=int, help="worker processes (default: the core count)")
+    run.add_argument("--executor", choices=EXECUTORS, default="local")
+    run.add_argument("--ray-address", help="address of an existing Ray cluster (with ray)")
+    run.add_argument("--force", action="store_true", help="rebuild every shard")
+    run.add_argument(
+        "--keep-going",
+        action="store_true",
+        help="exit 0 even when frames were quarantined",
+    )
     run.set_defaults(handler=command_run)
 
     synth = commands.add_parser("synth", help="generate a synthetic KITTI dataset")
@@ -105,6 +126,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     try:
         return args.handler(args)
-    except InputError as error:
+    except (InputError, RunLockError) as error:
         print(f"error: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT

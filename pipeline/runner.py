@@ -1,30 +1,30 @@
-"""The stage runner: frames -> stages -> shard files.
+"""The stage runner: the work of one shard, from frame files to a shard file.
 
 The unit of work is a shard: a fixed list of frames taken from the sorted frame ids of one split,
 so shard names and contents never depend on timing or on the order files were listed in.
+`build_shard_task` is a plain function of picklable arguments, so a process pool or a Ray task
+can run it; everything it writes goes through the atomic shard writer.
 """
 
 from __future__ import annotations
 
-import logging
-import sys
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-from tqdm import tqdm
-
 from pipeline.config import PipelineConfig
+from pipeline.errors import InputError
 from pipeline.frame import Frame
 from pipeline.kitti import FrameRef, read_frame
+from pipeline.manifest import QuarantineRecord, ShardEntry, entry_is_current, file_sha256
+from pipeline.manifest import inputs_hash as compute_inputs_hash
 from pipeline.rows import frame_row
-from pipeline.shards import write_shard
+from pipeline.shards import ShardWriter
+from schemas.frames import SCHEMA_VERSION
 from stages import lidar_disparity, object_points
-
-log = logging.getLogger(__name__)
 
 #: The stages, in the order they run; each sees what the earlier ones returned.
 STAGES: tuple[ModuleType, ...] = (lidar_disparity, object_points)
@@ -40,23 +40,22 @@ class ShardTask:
     frames: tuple[FrameRef, ...]
 
     @property
-    def name(self) -> str:
-        """The shard's file name: "<split>-NNNNN.parquet"."""
-        return f"{self.split}-{self.index:05d}.parquet"
+    def relative_path(self) -> str:
+        """The shard's path under OUT/shards: "<split>/<split>-NNNNN.parquet"."""
+        return f"{self.split}/{self.split}-{self.index:05d}.parquet"
 
     def path(self, out_dir: Path) -> Path:
-        """Where the shard lives: OUT/shards/<split>/<name>."""
-        return out_dir / SHARDS_FOLDER / self.split / self.name
+        """Where the shard lives: OUT/shards/<split>/<split>-NNNNN.parquet."""
+        return out_dir / SHARDS_FOLDER / self.relative_path
 
 
 @dataclass(frozen=True)
-class ShardResult:
-    """What building one shard produced."""
+class ShardOutcome:
+    """What one shard task did: its manifest entry, and whether it was kept from an earlier run."""
 
-    task: ShardTask
-    frames: int
-    objects: int
-    bytes: int
+    entry: ShardEntry
+    skipped: bool
+    seconds: float
 
 
 def plan_shards(refs: Iterable[FrameRef], frames_per_shard: int) -> list[ShardTask]:
@@ -80,60 +79,64 @@ def process_frame(frame: Frame, config: PipelineConfig) -> dict[str, Any]:
     return frame_row(frame, outputs)
 
 
-def build_shard(
+def _relative(path: str, root: Path) -> str:
+    try:
+        return Path(path).relative_to(root).as_posix()
+    except ValueError:
+        return path
+
+
+def _quarantine(ref: FrameRef, error: Exception) -> QuarantineRecord:
+    if isinstance(error, InputError):
+        return QuarantineRecord(
+            ref.frame_id, ref.split, ref.source, _relative(error.path, ref.root), error.reason
+        )
+    # Not a known kind of bad file: keep the frame's data safe and say what broke.
+    reason = f"unexpected {type(error).__name__} while processing: {error}"
+    return QuarantineRecord(ref.frame_id, ref.split, ref.source, ref.source, reason)
+
+
+def build_shard_task(
     task: ShardTask,
     config: PipelineConfig,
     out_dir: Path,
+    previous: ShardEntry | None = None,
+    force: bool = False,
     on_frame: Callable[[], None] | None = None,
-) -> ShardResult:
-    """Read, process and write one shard; InputError from a bad frame propagates."""
-    rows = []
-    for ref in task.frames:
-        frame = read_frame(ref, allow_missing_right=config.allow_missing_right)
-        rows.append(process_frame(frame, config))
-        if on_frame is not None:
-            on_frame()
-    size = write_shard(task.path(out_dir), rows, config)
-    objects = sum(len(row["objects"]) for row in rows)
-    return ShardResult(task, len(rows), objects, size)
-
-
-@dataclass(frozen=True)
-class RunSummary:
-    """Totals of one run."""
-
-    frames: int
-    objects: int
-    shards: int
-    bytes: int
-    seconds: float
-
-    def lines(self) -> list[str]:
-        rate = self.frames / self.seconds if self.seconds > 0 else float("inf")
-        return [
-            f"frames       {self.frames}",
-            f"objects      {self.objects}",
-            f"shard files  {self.shards} ({self.bytes / 1e6:.1f} MB)",
-            f"time         {self.seconds:.1f} s ({rate:.1f} frames/s)",
-        ]
-
-
-def run_stages(
-    refs: Sequence[FrameRef], out_dir: Path, config: PipelineConfig, progress: bool | None = None
-) -> RunSummary:
-    """Build every shard of these frames under out_dir/shards, one after another."""
+) -> ShardOutcome:
+    """Build one shard, or keep it when `previous` says it is current; bad frames quarantined."""
     start = time.perf_counter()
-    tasks = plan_shards(refs, config.shards.frames_per_shard)
-    show = sys.stderr.isatty() if progress is None else progress
-    results: list[ShardResult] = []
-    with tqdm(total=len(refs), unit="frame", disable=not show, desc="stages") as bar:
-        for task in tasks:
-            results.append(build_shard(task, config, out_dir, on_frame=lambda: bar.update(1)))
-            log.info("wrote %s (%d frames)", task.path(out_dir), len(task.frames))
-    return RunSummary(
-        frames=sum(r.frames for r in results),
-        objects=sum(r.objects for r in results),
-        shards=len(results),
-        bytes=sum(r.bytes for r in results),
-        seconds=time.perf_counter() - start,
+    config_hash = config.config_hash(SCHEMA_VERSION)
+    inputs = compute_inputs_hash(task.frames)
+    shards_dir = out_dir / SHARDS_FOLDER
+    if not force and entry_is_current(shards_dir, previous, config_hash, inputs):
+        assert previous is not None
+        return ShardOutcome(previous, True, time.perf_counter() - start)
+    quarantined = []
+    objects = 0
+    path = task.path(out_dir)
+    with ShardWriter(path, config) as writer:
+        for ref in task.frames:
+            try:
+                row = process_frame(read_frame(ref, config.allow_missing_right), config)
+            except Exception as error:  # noqa: BLE001 - every bad frame is recorded, none lost
+                quarantined.append(_quarantine(ref, error))
+            else:
+                writer.add(row)
+                objects += len(row["objects"])
+            if on_frame is not None:
+                on_frame()
+    entry = ShardEntry(
+        path=task.relative_path,
+        split=task.split,
+        index=task.index,
+        frames=tuple(ref.source for ref in task.frames),
+        rows=writer.rows_written,
+        objects=objects,
+        bytes=path.stat().st_size,
+        sha256=file_sha256(path),
+        config_hash=config_hash,
+        inputs_hash=inputs,
+        quarantined=tuple(quarantined),
     )
+    return ShardOutcome(entry, False, time.perf_counter() - start)

@@ -76,32 +76,67 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     fsync_directory(path.parent)
 
 
+class ShardWriter:
+    """Stream frame rows into one shard file, a row group at a time, and rename it into place.
+
+    Memory holds at most one row group of rows. Leaving the `with` block on an exception deletes
+    the temporary and leaves no file under the real name.
+    """
+
+    def __init__(self, path: Path, config: PipelineConfig) -> None:
+        self.path = path
+        self.rows_written = 0
+        self._schema = frame_schema(config)
+        self._row_group_frames = config.shards.row_group_frames
+        self._buffer: list[dict[str, Any]] = []
+        self._tmp = temporary_path(path)
+        compression = {
+            name: ("NONE" if name in UNCOMPRESSED_COLUMNS else "ZSTD")
+            for name in self._schema.names
+        }
+        levels = {n: config.shards.zstd_level for n, c in compression.items() if c == "ZSTD"}
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._writer = pq.ParquetWriter(
+            self._tmp,
+            self._schema,
+            compression=compression,
+            compression_level=levels,
+            use_dictionary=False,
+        )
+
+    def __enter__(self) -> ShardWriter:
+        return self
+
+    def add(self, row: dict[str, Any]) -> None:
+        """Queue one frame row; a full row group is written at once."""
+        self._buffer.append(row)
+        if len(self._buffer) == self._row_group_frames:
+            self._flush()
+
+    def _flush(self) -> None:
+        if self._buffer:
+            table = pa.Table.from_pylist(self._buffer, schema=self._schema)
+            self._writer.write_table(table, row_group_size=self._row_group_frames)
+            self.rows_written += len(self._buffer)
+            self._buffer = []
+
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        try:
+            if exc_type is None:
+                self._flush()
+            self._writer.close()
+            if exc_type is None:
+                with open(self._tmp, "rb+") as handle:
+                    os.fsync(handle.fileno())
+                os.replace(self._tmp, self.path)
+                fsync_directory(self.path.parent)
+        finally:
+            self._tmp.unlink(missing_ok=True)
+
+
 def write_shard(path: Path, rows: Sequence[dict[str, Any]], config: PipelineConfig) -> int:
     """Write frame rows to the shard file `path` atomically; returns its size in bytes."""
-    schema = frame_schema(config)
-    table = pa.Table.from_pylist(list(rows), schema=schema)
-    compression = {
-        name: ("NONE" if name in UNCOMPRESSED_COLUMNS else "ZSTD") for name in schema.names
-    }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temporary_path(path)
-    try:
-        with pq.ParquetWriter(
-            tmp,
-            schema,
-            compression=compression,
-            compression_level={
-                name: config.shards.zstd_level
-                for name, codec in compression.items()
-                if codec == "ZSTD"
-            },
-            use_dictionary=False,
-        ) as writer:
-            writer.write_table(table, row_group_size=config.shards.row_group_frames)
-        with open(tmp, "rb+") as handle:
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    fsync_directory(path.parent)
+    with ShardWriter(path, config) as writer:
+        for row in rows:
+            writer.add(row)
     return path.stat().st_size

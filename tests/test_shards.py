@@ -13,9 +13,10 @@ import pytest
 
 from pipeline.cli import main
 from pipeline.config import PipelineConfig, ShardConfig
+from pipeline.engine import RunOptions, run_pipeline
 from pipeline.kitti import discover_frames
 from pipeline.labels import read_labels
-from pipeline.runner import run_stages
+from pipeline.manifest import QUARANTINE_NAME
 from pipeline.shards import read_shard_metadata
 from schemas.frames import (
     DESCRIPTION_KEY,
@@ -31,8 +32,9 @@ from schemas.markdown import MARKDOWN_PATH, render_markdown
 def real_shards(kitti_object: Path, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("real_shards")
     config = PipelineConfig(allow_missing_right=True, shards=ShardConfig(2, 1))
-    summary = run_stages(discover_frames(kitti_object), out, config, progress=False)
-    assert (summary.frames, summary.shards) == (4, 3)
+    options = RunOptions(workers=1, progress=False)
+    summary = run_pipeline(discover_frames(kitti_object), out, config, options)
+    assert (summary.frames_done, summary.shards_built, summary.frames_quarantined) == (4, 3, 0)
     return out
 
 
@@ -125,15 +127,24 @@ def test_pandas_and_duckdb_read_shards(real_shards: Path) -> None:
 
 
 def test_missing_right_image_is_refused_by_default(kitti_object: Path, tmp_path: Path) -> None:
-    with pytest.raises(Exception, match=r"image_3/000000\.png: right image is missing"):
-        run_stages(discover_frames(kitti_object, ("training",)), tmp_path, PipelineConfig())
+    refs = discover_frames(kitti_object, ("training",))
+    summary = run_pipeline(refs, tmp_path, PipelineConfig(), RunOptions(workers=1))
+    assert (summary.frames_done, summary.frames_quarantined) == (0, 3)
+    records = [json.loads(line) for line in (tmp_path / QUARANTINE_NAME).read_text().splitlines()]
+    assert [r["file"] for r in records] == [f"training/image_3/00000{i}.png" for i in range(3)]
+    assert {r["reason"] for r in records} == {"right image is missing"}
 
 
 def test_cli_reports_bad_input_plainly(kitti_object: Path, tmp_path: Path, capsys) -> None:
-    assert main(["run", "--data", str(kitti_object), "--out", str(tmp_path)]) == 2
+    assert main(["run", "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path)]) == 2
     message = capsys.readouterr().err
-    assert "image_3/000000.png: right image is missing" in message
+    assert f"{tmp_path / 'nowhere'}: dataset folder does not exist" in message
     assert "Traceback" not in message
+    # Quarantined frames make the exit status non-zero unless --keep-going is given.
+    args = ["run", "--data", str(kitti_object), "--out", str(tmp_path / "out"), "--workers", "1"]
+    assert main(args) == 3
+    assert "quarantined" in capsys.readouterr().out
+    assert main([*args, "--keep-going"]) == 0
 
 
 def test_split_lists_choose_frames(kitti_object: Path, tmp_path: Path) -> None:

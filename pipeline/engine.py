@@ -1,0 +1,191 @@
+"""Run shard tasks on one of three executors and keep the output folder consistent.
+
+- serial: in this process (one worker), with a progress update per frame;
+- process: a local process pool of N workers;
+- ray: Ray tasks, on a local Ray or an existing cluster (`ray_address`).
+Each writes through the same atomic shard writer, so the output is byte-identical whatever ran
+it. The run holds OUT/.lock, removes a killed run's temporaries first, rewrites the manifest
+after every shard, and writes _SUCCESS last.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+
+from tqdm import tqdm
+
+from pipeline.config import PipelineConfig
+from pipeline.kitti import FrameRef
+from pipeline.manifest import (
+    SUCCESS_NAME,
+    RunLock,
+    read_manifest,
+    remove_temporaries,
+    write_manifest,
+    write_quarantine,
+)
+from pipeline.runner import SHARDS_FOLDER, ShardOutcome, build_shard_task, plan_shards
+from schemas.frames import SCHEMA_VERSION
+
+log = logging.getLogger(__name__)
+EXECUTORS = ("local", "ray")
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How to run: executor, workers, Ray address, rebuild policy, progress display."""
+
+    executor: str = "local"  # "local" (one process, or a pool when workers > 1) or "ray"
+    workers: int | None = None  # default: the number of cores
+    ray_address: str | None = None
+    force: bool = False
+    progress: bool | None = None  # None: a bar only when stderr is a terminal
+
+    @property
+    def worker_count(self) -> int:
+        return self.workers or os.cpu_count() or 1
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """Totals of one run."""
+
+    frames_done: int
+    frames_quarantined: int
+    frames_skipped: int  # in shards kept from an earlier run
+    objects: int
+    shards_built: int
+    shards_skipped: int
+    bytes: int
+    seconds: float
+
+    def lines(self) -> list[str]:
+        built = self.frames_done + self.frames_quarantined
+        rate = built / self.seconds if self.seconds > 0 else float("inf")
+        return [
+            f"frames       {self.frames_done} done, {self.frames_quarantined} quarantined, "
+            f"{self.frames_skipped} skipped (already built)",
+            f"objects      {self.objects}",
+            f"shard files  {self.shards_built} built, {self.shards_skipped} kept "
+            f"({self.bytes / 1e6:.1f} MB in all)",
+            f"time         {self.seconds:.1f} s ({rate:.1f} frames/s)",
+        ]
+
+
+def _serial(tasks, previous, config, out_dir, options, bar) -> Iterator[ShardOutcome]:
+    for task in tasks:
+        outcome = build_shard_task(
+            task,
+            config,
+            out_dir,
+            previous.get(task.relative_path),
+            options.force,
+            on_frame=lambda: bar.update(1),
+        )
+        yield outcome
+
+
+def _process_pool(tasks, previous, config, out_dir, options, bar) -> Iterator[ShardOutcome]:
+    with ProcessPoolExecutor(max_workers=options.worker_count) as pool:
+        futures = {
+            pool.submit(
+                build_shard_task,
+                task,
+                config,
+                out_dir,
+                previous.get(task.relative_path),
+                options.force,
+            ): task
+            for task in tasks
+        }
+        for future in as_completed(futures):
+            outcome = future.result()
+            bar.update(len(futures[future].frames))
+            yield outcome
+
+
+def _ray(tasks, previous, config, out_dir, options, bar) -> Iterator[ShardOutcome]:
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    import ray
+
+    started_here = not ray.is_initialized()
+    if started_here:
+        if options.ray_address:
+            ray.init(address=options.ray_address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=options.worker_count, include_dashboard=False, log_to_driver=False)
+    try:
+        remote = ray.remote(build_shard_task)
+        pending = {
+            remote.remote(
+                task, config, out_dir, previous.get(task.relative_path), options.force
+            ): task
+            for task in tasks
+        }
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                task = pending.pop(ref)
+                bar.update(len(task.frames))
+                yield ray.get(ref)
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+def run_pipeline(
+    refs: Sequence[FrameRef], out_dir: Path, config: PipelineConfig, options: RunOptions
+) -> RunSummary:
+    """Build every shard of these frames under OUT/shards; see the module docstring."""
+    if options.executor not in EXECUTORS:
+        raise ValueError(f"unknown executor {options.executor!r}; choose from {EXECUTORS}")
+    start = time.perf_counter()
+    shards_dir = out_dir / SHARDS_FOLDER
+    tasks = plan_shards(refs, config.shards.frames_per_shard)
+    with RunLock(out_dir):
+        shards_dir.mkdir(parents=True, exist_ok=True)
+        (shards_dir / SUCCESS_NAME).unlink(missing_ok=True)
+        removed = remove_temporaries(shards_dir)
+        if removed:
+            log.warning("removed %d temporaries left by an interrupted run", removed)
+        previous = read_manifest(shards_dir)
+        planned = {t.relative_path for t in tasks}
+        # Entries of shards this run does not plan (another split, say) are kept as they are.
+        entries = {p: e for p, e in previous.items() if p not in planned}
+        outcomes: list[ShardOutcome] = []
+        config_hash = config.config_hash(SCHEMA_VERSION)
+        show = sys.stderr.isatty() if options.progress is None else options.progress
+        if options.executor == "ray":
+            executor = _ray
+        elif options.worker_count > 1 and len(tasks) > 1:
+            executor = _process_pool
+        else:
+            executor = _serial
+        with tqdm(total=len(refs), unit="frame", disable=not show, desc="stages") as bar:
+            for outcome in executor(tasks, previous, config, out_dir, options, bar):
+                outcomes.append(outcome)
+                entries[outcome.entry.path] = outcome.entry
+                write_manifest(shards_dir, entries.values(), config_hash)
+                verb = "kept" if outcome.skipped else "wrote"
+                log.info("%s %s (%d rows)", verb, outcome.entry.path, outcome.entry.rows)
+        write_quarantine(out_dir, [r for e in entries.values() for r in e.quarantined])
+        (shards_dir / SUCCESS_NAME).write_bytes(b"")
+    built = [o.entry for o in outcomes if not o.skipped]
+    kept = [o.entry for o in outcomes if o.skipped]
+    return RunSummary(
+        frames_done=sum(e.rows for e in built),
+        frames_quarantined=sum(len(e.quarantined) for e in built + kept),
+        frames_skipped=sum(e.rows for e in kept),
+        objects=sum(e.objects for e in built + kept),
+        shards_built=len(built),
+        shards_skipped=len(kept),
+        bytes=sum(e.bytes for e in built + kept),
+        seconds=time.perf_counter() - start,
+    )

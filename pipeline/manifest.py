@@ -1,0 +1,179 @@
+"""The run's bookkeeping in OUT: the shard manifest, the quarantine list, _SUCCESS and the lock.
+
+- OUT/shards/_manifest.json: every shard's frames, rows, bytes, sha256, and the hashes of the
+  configuration and of the input files that made it. Rewritten atomically after each shard, in
+  sorted order and without timestamps, so the same inputs always give the same manifest.
+- OUT/quarantine.jsonl: one JSON line a refused frame (frame id, source, file at fault, reason).
+- OUT/shards/_SUCCESS: written last, only when every shard is built.
+- OUT/.lock: held (flock) for the whole run; the kernel drops it when the process dies.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import os
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import IO, Any
+
+from pipeline.kitti import FrameRef
+from pipeline.shards import TEMPORARY_PREFIX, atomic_write_bytes
+
+MANIFEST_NAME = "_manifest.json"
+SUCCESS_NAME = "_SUCCESS"
+QUARANTINE_NAME = "quarantine.jsonl"
+LOCK_NAME = ".lock"
+MANIFEST_VERSION = 1
+#: The files of a frame that its shard row depends on, (folder, suffix).
+INPUT_FILES = (
+    ("image_2", ".png"),
+    ("image_3", ".png"),
+    ("velodyne", ".bin"),
+    ("calib", ".txt"),
+    ("label_2", ".txt"),
+)
+_HASH_CHUNK = 1 << 20
+
+
+@dataclass(frozen=True)
+class QuarantineRecord:
+    """A frame that was refused, and why."""
+
+    frame_id: str
+    split: str
+    source: str  # "training/000123"
+    file: str  # the file at fault, relative to the dataset root where possible
+    reason: str
+
+
+@dataclass(frozen=True)
+class ShardEntry:
+    """One shard as recorded in the manifest."""
+
+    path: str  # relative to OUT/shards: "train/train-00000.parquet"
+    split: str
+    index: int
+    frames: tuple[str, ...]  # sources of the frames assigned to it, quarantined ones included
+    rows: int
+    objects: int
+    bytes: int
+    sha256: str
+    config_hash: str
+    inputs_hash: str
+    quarantined: tuple[QuarantineRecord, ...]
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> ShardEntry:
+        records = tuple(QuarantineRecord(**r) for r in data["quarantined"])
+        return cls(**{**data, "frames": tuple(data["frames"]), "quarantined": records})
+
+
+def file_sha256(path: Path) -> str:
+    """sha256 hex of a file's bytes, read in chunks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while chunk := handle.read(_HASH_CHUNK):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def inputs_hash(frames: Iterable[FrameRef]) -> str:
+    """sha256 hex over the relative names and contents of every input file of these frames.
+
+    Contents, not timestamps: a copied or moved dataset keeps its shards valid.
+    """
+    digest = hashlib.sha256()
+    for ref in frames:
+        for folder, suffix in INPUT_FILES:
+            path = ref.path(folder, suffix)
+            digest.update(f"{ref.subset}/{folder}/{ref.frame_id}{suffix}\0".encode())
+            if path.is_file():
+                digest.update(file_sha256(path).encode())
+            else:
+                digest.update(b"missing")
+    return digest.hexdigest()
+
+
+def read_manifest(shards_dir: Path) -> dict[str, ShardEntry]:
+    """The manifest's entries by shard path; empty when there is none or it is unreadable."""
+    path = shards_dir / MANIFEST_NAME
+    try:
+        data = json.loads(path.read_text())
+        return {e["path"]: ShardEntry.from_json(e) for e in data["shards"]}
+    except (FileNotFoundError, json.JSONDecodeError, KeyError, TypeError):
+        return {}
+
+
+def write_manifest(shards_dir: Path, entries: Iterable[ShardEntry], config_hash: str) -> None:
+    """Atomically write the manifest, shards sorted by path."""
+    shards = sorted((asdict(e) for e in entries), key=lambda e: e["path"])
+    payload = {"manifest_version": MANIFEST_VERSION, "config_hash": config_hash, "shards": shards}
+    text = json.dumps(payload, indent=1, sort_keys=True) + "\n"
+    atomic_write_bytes(shards_dir / MANIFEST_NAME, text.encode())
+
+
+def write_quarantine(out_dir: Path, records: Iterable[QuarantineRecord]) -> None:
+    """Atomically write OUT/quarantine.jsonl, one record a line, sorted by source."""
+    ordered = sorted(records, key=lambda r: (r.split, r.source))
+    text = "".join(json.dumps(asdict(r), sort_keys=True) + "\n" for r in ordered)
+    atomic_write_bytes(out_dir / QUARANTINE_NAME, text.encode())
+
+
+def entry_is_current(shards_dir: Path, entry: ShardEntry | None, config_hash: str, inputs: str):
+    """Whether a manifest entry's shard can be kept: same configuration and inputs, file intact."""
+    if entry is None or entry.config_hash != config_hash or entry.inputs_hash != inputs:
+        return False
+    path = shards_dir / entry.path
+    if not path.is_file() or path.stat().st_size != entry.bytes:
+        return False
+    return file_sha256(path) == entry.sha256
+
+
+def remove_temporaries(shards_dir: Path) -> int:
+    """Delete temporaries left by a killed run (dot-prefixed *.tmp-* files); returns the count."""
+    removed = 0
+    for path in shards_dir.rglob(f"{TEMPORARY_PREFIX}*.tmp-*"):
+        path.unlink(missing_ok=True)
+        removed += 1
+    return removed
+
+
+class RunLockError(RuntimeError):
+    """Another run holds the output folder."""
+
+
+class RunLock:
+    """An exclusive, non-blocking flock on OUT/.lock for the lifetime of a run."""
+
+    def __init__(self, out_dir: Path) -> None:
+        self.path = out_dir / LOCK_NAME
+        self._handle: IO[str] | None = None
+
+    def __enter__(self) -> RunLock:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        handle = open(self.path, "a+")  # noqa: SIM115 - held open for the whole run
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            holder = handle.read().strip() or "unknown"
+            handle.close()
+            raise RunLockError(
+                f"{self.path}: another run (pid {holder}) is writing to this output folder; "
+                "wait for it to finish or choose another OUT"
+            ) from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(str(os.getpid()))
+        handle.flush()
+        self._handle = handle
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._handle is not None:
+            fcntl.flock(self._handle, fcntl.LOCK_UN)
+            self._handle.close()
+            self._handle = None
