@@ -1,0 +1,178 @@
+"""The engine: identical output on every executor, resume, kill -9, quarantine, the lock."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from pipeline.config import PipelineConfig, ShardConfig
+from pipeline.engine import RunOptions, run_pipeline
+from pipeline.kitti import discover_frames
+from pipeline.manifest import MANIFEST_NAME, QUARANTINE_NAME, SUCCESS_NAME, RunLock
+from tests.conftest import PROJECT_ROOT, cropped_png, make_stereo_dataset
+
+CONFIG = PipelineConfig(shards=ShardConfig(frames_per_shard=2, row_group_frames=1))
+
+
+def _outputs(out: Path) -> dict[str, bytes]:
+    """Every file a run leaves, by path relative to OUT (the lock excluded)."""
+    files = {}
+    for path in sorted(out.rglob("*")):
+        if path.is_file() and path.name != ".lock":
+            files[path.relative_to(out).as_posix()] = path.read_bytes()
+    return files
+
+
+def _run(data: Path, out: Path, **options) -> object:
+    refs = discover_frames(data)
+    return run_pipeline(refs, out, CONFIG, RunOptions(progress=False, **options))
+
+
+@pytest.fixture(scope="module")
+def dataset(kitti_object: Path, tmp_path_factory) -> Path:
+    return make_stereo_dataset(kitti_object, tmp_path_factory.mktemp("data"), frames=7)
+
+
+@pytest.fixture(scope="module")
+def clean_run(dataset: Path, tmp_path_factory) -> dict[str, bytes]:
+    out = tmp_path_factory.mktemp("clean")
+    summary = _run(dataset, out, workers=1)
+    assert (summary.frames_done, summary.shards_built) == (7, 4)
+    return _outputs(out)
+
+
+def test_one_worker_two_workers_and_ray_give_identical_bytes(
+    dataset: Path, clean_run: dict[str, bytes], tmp_path: Path
+) -> None:
+    assert SUCCESS_NAME in "".join(clean_run)
+    pool = tmp_path / "another name"
+    _run(dataset, pool, workers=2)
+    assert _outputs(pool) == clean_run
+    ray_out = tmp_path / "ray"
+    _run(dataset, ray_out, executor="ray", workers=2)
+    assert _outputs(ray_out) == clean_run
+
+
+def test_rerun_skips_current_and_rebuilds_damaged_shards(dataset: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    _run(dataset, out, workers=1)
+    first = _outputs(out)
+    again = _run(dataset, out, workers=1)
+    assert (again.shards_built, again.shards_skipped, again.frames_skipped) == (0, 4, 7)
+    shards = out / "shards" / "training"
+    (shards / "training-00001.parquet").unlink()
+    data = (shards / "training-00002.parquet").read_bytes()
+    (shards / "training-00002.parquet").write_bytes(data[: len(data) // 2])  # truncated
+    data = bytearray((shards / "training-00003.parquet").read_bytes())
+    data[100] ^= 0xFF  # corrupt, same size
+    (shards / "training-00003.parquet").write_bytes(bytes(data))
+    repaired = _run(dataset, out, workers=1)
+    assert (repaired.shards_built, repaired.shards_skipped) == (3, 1)
+    assert _outputs(out) == first
+    forced = _run(dataset, out, workers=1, force=True)
+    assert forced.shards_built == 4
+    stale = run_pipeline(
+        discover_frames(dataset),
+        out,
+        CONFIG.replace(allow_missing_right=True),
+        RunOptions(workers=1, progress=False),
+    )
+    assert stale.shards_built == 4  # another configuration hash: every shard is stale
+
+
+def test_killed_run_then_rerun_matches_clean_run(
+    dataset: Path, clean_run: dict[str, bytes], tmp_path: Path
+) -> None:
+    out = tmp_path / "killed"
+    command = [sys.executable, "-m", "pipeline", "run", "--data", str(dataset), "--out", str(out)]
+    command += ["--frames-per-shard", "2", "--row-group-frames", "1", "--workers", "1"]
+    process = subprocess.Popen(command, cwd=PROJECT_ROOT, stdout=subprocess.DEVNULL)
+    deadline = time.monotonic() + 60
+    # Kill while a shard is half written: a temporary exists and the manifest lists some shards.
+    while time.monotonic() < deadline and process.poll() is None:
+        temporaries = list((out / "shards").rglob(".*.tmp-*")) if out.exists() else []
+        if temporaries and (out / "shards" / MANIFEST_NAME).exists():
+            os.kill(process.pid, signal.SIGKILL)
+            break
+        time.sleep(0.002)
+    process.wait()
+    assert process.returncode == -signal.SIGKILL, "the run ended before it could be killed"
+    leftover = _outputs(out)
+    assert SUCCESS_NAME not in "".join(leftover)
+    for name in leftover:
+        if name.endswith(".parquet"):
+            assert name in clean_run and leftover[name] == clean_run[name]  # no partial shard
+    summary = _run(dataset, out, workers=1)
+    assert summary.shards_skipped >= 1
+    assert _outputs(out) == clean_run
+
+
+def test_second_concurrent_run_is_refused(dataset: Path, tmp_path: Path) -> None:
+    out = tmp_path / "locked"
+    with RunLock(out):
+        result = subprocess.run(
+            [sys.executable, "-m", "pipeline", "run", "--data", str(dataset), "--out", str(out)],
+            cwd=PROJECT_ROOT,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+    assert result.returncode == 2
+    assert "another run" in result.stderr and str(out / ".lock") in result.stderr
+    assert not (out / "shards").exists()
+
+
+def test_every_kind_of_bad_frame_is_quarantined(kitti_object: Path, tmp_path: Path) -> None:
+    data = make_stereo_dataset(kitti_object, tmp_path / "data", frames=10)
+    training = data / "training"
+    damage = {
+        "000001": ("image_2/000001.png", "PNG does not decode"),
+        "000002": ("velodyne/000002.bin", "not a multiple of 16"),
+        "000003": ("calib/000003.txt", "missing calibration key(s): Tr_imu_to_velo"),
+        "000004": ("calib/000004.txt", "non-finite"),
+        "000005": ("label_2/000005.txt", "label line has 14 fields"),
+        "000006": ("image_3/000006.png", "right image is missing"),
+        "000007": ("image_3/000007.png", "right image is 1242x374, left image is 1242x375"),
+        "000008": ("label_2/000008.txt", "negative dimension"),
+    }
+    png = (training / "image_2/000001.png").read_bytes()
+    (training / "image_2/000001.png").write_bytes(png[: len(png) // 3])
+    velodyne = (training / "velodyne/000002.bin").read_bytes()
+    (training / "velodyne/000002.bin").write_bytes(velodyne[:-6])
+    calib = (training / "calib/000003.txt").read_text().splitlines()
+    without_imu = [line for line in calib if not line.startswith("Tr_imu_to_velo")]
+    (training / "calib/000003.txt").write_text("\n".join(without_imu))
+    with_inf = "\n".join(calib).replace("7.215377000000e+02", "inf", 1)
+    (training / "calib/000004.txt").write_text(with_inf)
+    label = (training / "label_2/000005.txt").read_text().splitlines()
+    (training / "label_2/000005.txt").write_text(label[0] + "\n" + label[1].rsplit(" ", 1)[0])
+    (training / "image_3/000006.png").unlink()
+    cropped = cropped_png(training / "image_3/000007.png", rows=1)
+    (training / "image_3/000007.png").write_bytes(cropped)
+    (training / "label_2/000008.txt").write_text(label[0].replace(" 1.63 ", " -1.63 "))
+
+    out = tmp_path / "out"
+    command = [sys.executable, "-m", "pipeline", "run", "--data", str(data), "--out", str(out)]
+    result = subprocess.run(command, cwd=PROJECT_ROOT, capture_output=True, text=True)
+    assert result.returncode == 3, result.stderr
+    assert "2 done, 8 quarantined" in result.stdout
+    records = [json.loads(x) for x in (out / QUARANTINE_NAME).read_text().splitlines()]
+    assert {r["frame_id"]: (r["file"], r["reason"]) for r in records}.keys() == damage.keys()
+    for record in records:
+        file, reason = damage[record["frame_id"]]
+        assert record["file"] == f"training/{file}"
+        assert reason in record["reason"]
+    # The good frames all landed.
+    import pyarrow.parquet as pq
+
+    table = pq.ParquetDataset(sorted((out / "shards").rglob("*.parquet"))).read()
+    assert sorted(table.column("frame_id").to_pylist()) == ["000000", "000009"]
+    kept = subprocess.run([*command, "--keep-going"], cwd=PROJECT_ROOT, capture_output=True)
+    assert kept.returncode == 0
