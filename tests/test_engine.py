@@ -16,7 +16,8 @@ from pipeline.config import PipelineConfig, ShardConfig
 from pipeline.engine import RunOptions, run_pipeline
 from pipeline.kitti import discover_frames
 from pipeline.manifest import MANIFEST_NAME, QUARANTINE_NAME, SUCCESS_NAME, RunLock
-from tests.conftest import PROJECT_ROOT, cropped_png, make_stereo_dataset
+from pipeline.testdata import make_stereo_dataset
+from tests.conftest import PROJECT_ROOT, cropped_png
 
 CONFIG = PipelineConfig(shards=ShardConfig(frames_per_shard=2, row_group_frames=1))
 
