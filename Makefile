@@ -12,11 +12,12 @@ RUN_FLAGS := $(if $(DATA),--data $(DATA),--synthetic-frames $(SYNTH_FRAMES)) \
              $(if $(filter 1,$(ALLOW_MISSING_RIGHT)),--allow-missing-right) \
              $(if $(filter 1,$(FILTER_BLEEDING)),--filter-bleeding)
 
-.PHONY: help setup stages test lint format clean
+.PHONY: help setup stages test lint format bench clean
 
 help:
 	@echo "make stages [DATA=kitti_root] [OUT=out]   build training shards (synthetic set without DATA)"
 	@echo "make test                                 lint, format check and the test suite"
+	@echo "make bench                                speed, scaling and memory; writes bench.json"
 
 setup: .venv/.installed
 
@@ -24,7 +25,7 @@ setup: .venv/.installed
 	bash scripts/setup.sh
 
 stages: setup
-	$(PY) -m pipeline run --out $(OUT) $(RUN_FLAGS)
+	$(PY) -m pipeline run --out $(OUT) $(RUN_FLAGS) $(if $(WORKERS),--workers $(WORKERS))
 
 lint: setup
 	$(PY) -m ruff check .
@@ -36,6 +37,9 @@ format: setup
 
 test: lint
 	$(PY) -m pytest
+
+bench: setup
+	$(PY) scripts/bench.py --json bench.json
 
 clean:
 	rm -rf $(OUT) .pytest_cache .ruff_cache

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import hashlib
 import logging
 import sys
 from collections.abc import Sequence
@@ -16,6 +17,7 @@ from pipeline.manifest import QUARANTINE_NAME, RunLockError
 
 log = logging.getLogger("pipeline")
 SYNTHETIC_FOLDER = "synthetic_kitti"
+SYNTHETIC_MARKER = ".generated"
 EXIT_BAD_INPUT = 2
 EXIT_QUARANTINED = 3
 
@@ -31,10 +33,26 @@ def _config_from_args(args: argparse.Namespace) -> PipelineConfig:
     )
 
 
+def _generator_fingerprint(frames: int, seed: int) -> str:
+    """What a generated set depends on: its size, seed and the generator's source code."""
+    digest = hashlib.sha256(f"{frames}:{seed}".encode())
+    for path in sorted(Path(__file__).with_name("synthetic").glob("*.py")):
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
 def _generate(root: Path, frames: int, seed: int) -> None:
+    """Generate the synthetic set into root, unless the same one is already there."""
     from pipeline.synthetic import generate_synthetic_kitti
 
+    marker = root / SYNTHETIC_MARKER
+    fingerprint = _generator_fingerprint(frames, seed)
+    if marker.is_file() and marker.read_text() == fingerprint:
+        print(f"synthetic KITTI set in {root} is current; not generating it again")
+        return
+    marker.unlink(missing_ok=True)
     summary = generate_synthetic_kitti(root, num_frames=frames, seed=seed)
+    marker.write_text(fingerprint)
     log.info("synthetic KITTI: %s", summary)
 
 
@@ -42,7 +60,7 @@ def command_run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if args.data is None:
         data = out / SYNTHETIC_FOLDER
-        print(f"no DATA given: generating {args.synthetic_frames} synthetic KITTI frames in {data}")
+        print(f"no DATA given: using {args.synthetic_frames} synthetic KITTI frames in {data}")
         _generate(data, args.synthetic_frames, args.seed)
     else:
         data = Path(args.data)
