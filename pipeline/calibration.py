@@ -66,23 +66,24 @@ class Calibration:
             if not sep:
                 raise InputError(path, f"expected 'KEY: numbers', got {line[:40]!r}", number)
             key = key.strip()
+            if key not in CALIBRATION_SHAPES:
+                continue  # raw KITTI files also carry lines such as calib_time
             try:
                 numbers = np.array([float(x) for x in rest.split()], dtype=np.float64)
             except ValueError:
                 raise InputError(
                     path, f"{key} holds a value that is not a number", number
                 ) from None
-            if key in CALIBRATION_SHAPES:
-                shape = CALIBRATION_SHAPES[key]
-                if numbers.size != shape[0] * shape[1]:
-                    raise InputError(
-                        path,
-                        f"{key} has {numbers.size} numbers, expected {shape[0] * shape[1]}",
-                        number,
-                    )
-                if not np.all(np.isfinite(numbers)):
-                    raise InputError(path, f"{key} holds a non-finite number", number)
-                values[key] = numbers.reshape(shape)
+            shape = CALIBRATION_SHAPES[key]
+            if numbers.size != shape[0] * shape[1]:
+                raise InputError(
+                    path,
+                    f"{key} has {numbers.size} numbers, expected {shape[0] * shape[1]}",
+                    number,
+                )
+            if not np.all(np.isfinite(numbers)):
+                raise InputError(path, f"{key} holds a non-finite number", number)
+            values[key] = numbers.reshape(shape)
         missing = [key for key in CALIBRATION_SHAPES if key not in values]
         if missing:
             raise InputError(path, f"missing calibration key(s): {', '.join(missing)}")
@@ -110,11 +111,11 @@ class Calibration:
         return "\n".join(lines) + "\n"
 
     def _check_rectified(self, path: str | Path) -> None:
-        """P2 and P3 must describe a rectified pair: same rows 1 and 2 up to translation."""
+        """P2 and P3 must be a rectified pair: the same intrinsics, only translations differ."""
         if self.P2[0, 0] <= 0 or self.P2[1, 1] <= 0:
             raise InputError(path, "P2 has a non-positive focal length")
-        if not np.isclose(self.P2[0, 0], self.P3[0, 0], rtol=1e-6):
-            raise InputError(path, "P2 and P3 have different focal lengths: not a rectified pair")
+        if not np.allclose(self.P2[:, :3], self.P3[:, :3], rtol=1e-6, atol=1e-9):
+            raise InputError(path, "P2 and P3 have different intrinsics: not a rectified pair")
         if self.baseline <= 0:
             raise InputError(path, f"baseline {self.baseline:.4f} m is not positive")
 

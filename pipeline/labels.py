@@ -61,11 +61,14 @@ class ObjectLabels:
     def difficulty(self) -> np.ndarray:
         """(N,) int8 devkit difficulty: 0 easy, 1 moderate, 2 hard, -1 in no level."""
         height = self.bbox[:, 3] - self.bbox[:, 1]
+        # DontCare rows carry -1 fillers that would pass the occlusion and truncation tests.
+        real = np.array([t != "DontCare" for t in self.type], dtype=bool)
         level = np.full(len(self), -1, dtype=np.int8)
         # From hardest to easiest, so the easiest level an object meets is the one kept.
         for index in (2, 1, 0):
             meets = (
-                (height > DIFFICULTY_MIN_HEIGHT[index])
+                real
+                & (height > DIFFICULTY_MIN_HEIGHT[index])
                 & (self.occluded <= DIFFICULTY_MAX_OCCLUSION[index])
                 & (self.truncated <= DIFFICULTY_MAX_TRUNCATION[index])
             )

@@ -89,3 +89,17 @@ def test_bad_calibration_names_file_and_key(kitti_object, tmp_path, edit, messag
 def test_missing_calibration_file(tmp_path) -> None:
     with pytest.raises(InputError, match="missing"):
         Calibration.from_file(tmp_path / "nope.txt")
+
+
+def test_unknown_lines_such_as_calib_time_are_ignored(kitti_object: Path) -> None:
+    text = "calib_time: 09-Jan-2012 13:57:47\n" + _calibration_text(kitti_object)
+    assert Calibration.from_text(text).baseline == pytest.approx(BASELINE_2011_09_26)
+
+
+def test_unrectified_pair_is_refused(kitti_object: Path) -> None:
+    text = _calibration_text(kitti_object).replace(
+        "P3: 7.215377000000e+02 0.000000000000e+00 6.095593000000e+02",
+        "P3: 7.215377000000e+02 0.000000000000e+00 6.195593000000e+02",
+    )
+    with pytest.raises(InputError, match="not a rectified pair"):
+        Calibration.from_text(text)
