@@ -19,6 +19,8 @@ import numpy as np
 _CORNER_X = np.array([1, 1, -1, -1, 1, 1, -1, -1], dtype=np.float64) / 2  # times l
 _CORNER_Y = np.array([0, 0, 0, 0, -1, -1, -1, -1], dtype=np.float64)  # times h
 _CORNER_Z = np.array([1, -1, -1, 1, 1, -1, -1, 1], dtype=np.float64) / 2  # times w
+#: Slack of the coarse float32 pre-test, m: far above float32 rounding at KITTI ranges.
+_COARSE_MARGIN_M = 0.01
 
 
 def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
@@ -80,16 +82,21 @@ def points_in_boxes(
     location = np.asarray(location, dtype=np.float64).reshape(-1, 3)
     rotation_y = np.asarray(rotation_y, dtype=np.float64).reshape(-1)
     inside = np.zeros((len(dimensions), len(points)), dtype=bool)
-    for n, ((h, w, length), origin, yaw) in enumerate(
-        zip(dimensions, location, rotation_y, strict=True)
-    ):
-        offset_x = points[:, 0] - origin[0]
-        offset_z = points[:, 2] - origin[2]
-        near = np.flatnonzero(offset_x**2 + offset_z**2 <= (length**2 + w**2) / 4)
+    # A float32 copy of x and z makes the coarse bird's-eye test cheap; the exact test is float64.
+    coarse_x, coarse_z = points[:, 0].astype(np.float32), points[:, 2].astype(np.float32)
+    boxes = zip(dimensions, location, rotation_y, strict=True)
+    for n, ((h, w, length), origin, yaw) in enumerate(boxes):
+        radius = np.float32(np.hypot(length, w) / 2 + _COARSE_MARGIN_M)
+        near = np.flatnonzero(
+            (np.abs(coarse_x - np.float32(origin[0])) <= radius)
+            & (np.abs(coarse_z - np.float32(origin[2])) <= radius)
+        )
+        offset_x = points[near, 0] - origin[0]
+        offset_z = points[near, 2] - origin[2]
         c, s = np.cos(yaw), np.sin(yaw)
         # local = R^T (p - origin) for the rotation about y of box_corners.
-        local_x = c * offset_x[near] - s * offset_z[near]
-        local_z = s * offset_x[near] + c * offset_z[near]
+        local_x = c * offset_x - s * offset_z
+        local_z = s * offset_x + c * offset_z
         local_y = points[near, 1] - origin[1]
         hit = (
             (np.abs(local_x) <= length / 2)

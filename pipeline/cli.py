@@ -30,6 +30,7 @@ def _config_from_args(args: argparse.Namespace) -> PipelineConfig:
             frames_per_shard=args.frames_per_shard, row_group_frames=args.row_group_frames
         ),
         allow_missing_right=args.allow_missing_right,
+        decode_images=args.decode_images,
     )
 
 
@@ -107,6 +108,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--filter-bleeding",
         action="store_true",
         help="drop LiDAR points hidden from the camera at object edges",
+    )
+    run.add_argument(
+        "--decode-images",
+        action="store_true",
+        help="fully decode every PNG as well as checking its chunks and CRCs (slower)",
     )
     run.add_argument("--frames-per-shard", type=int, default=ShardConfig.frames_per_shard)
     run.add_argument("--row-group-frames", type=int, default=ShardConfig.row_group_frames)

@@ -119,6 +119,8 @@ class PipelineConfig:
     occupancy: OccupancyConfig = field(default_factory=OccupancyConfig)
     #: Accept frames with no right image (right_png is then null) instead of refusing them.
     allow_missing_right: bool = False
+    #: Fully decode every input PNG (about 10 ms each) on top of the chunk and CRC check.
+    decode_images: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready dict of every setting."""

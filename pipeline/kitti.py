@@ -20,7 +20,7 @@ from pipeline.calibration import Calibration
 from pipeline.errors import InputError
 from pipeline.frame import Frame
 from pipeline.labels import ObjectLabels, read_labels
-from pipeline.png import decode_png, png_size
+from pipeline.png import check_png_chunks, decode_png, png_size
 
 #: Split list name -> the subset folder its frames live in.
 SPLIT_SUBSETS = {"train": "training", "val": "training", "test": "testing"}
@@ -104,22 +104,32 @@ def read_velodyne(path: str | Path) -> np.ndarray:
     return points
 
 
-def _checked_image(path: Path, what: str) -> tuple[bytes, int, int]:
-    """Read a PNG, check it decodes, and return its bytes and (width, height) from the header."""
+def _checked_image(path: Path, what: str, decode: bool) -> tuple[bytes, int, int]:
+    """Read a PNG, check it, and return its bytes and (width, height) from the header.
+
+    The check verifies every chunk and its CRC-32 (catching truncation and corruption); with
+    `decode` the image is also fully decoded, which costs about 10 ms a KITTI image.
+    """
     data = _read_bytes(path, what)
     width, height = png_size(data, path)
-    # Inflating every row is what finds a corrupt stream; a grey decode is the cheapest full one.
-    decode_png(data, path, cv2.IMREAD_GRAYSCALE)
+    check_png_chunks(data, path)
+    if decode:
+        decode_png(data, path, cv2.IMREAD_GRAYSCALE)
     return data, width, height
 
 
-def read_frame(ref: FrameRef, allow_missing_right: bool = False) -> Frame:
+def read_frame(
+    ref: FrameRef, allow_missing_right: bool = False, decode_images: bool = False
+) -> Frame:
     """Read and validate one frame's files; InputError names the file at fault."""
-    left_png, width, height = _checked_image(ref.path("image_2", ".png"), "left image")
+    left_path = ref.path("image_2", ".png")
+    left_png, width, height = _checked_image(left_path, "left image", decode_images)
     right_path = ref.path("image_3", ".png")
     right_png: bytes | None
     if right_path.is_file() or not allow_missing_right:
-        right_png, right_width, right_height = _checked_image(right_path, "right image")
+        right_png, right_width, right_height = _checked_image(
+            right_path, "right image", decode_images
+        )
         if (right_width, right_height) != (width, height):
             raise InputError(
                 right_path,

@@ -7,6 +7,7 @@ largest storable disparity is 65535 / 256 = 255.996 px.
 from __future__ import annotations
 
 import struct
+import zlib
 from pathlib import Path
 
 import cv2
@@ -19,9 +20,15 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 DISPARITY_SCALE = 256.0
 #: The largest disparity a uint16 PNG can hold, px.
 MAX_STORABLE_DISPARITY = np.iinfo(np.uint16).max / DISPARITY_SCALE
-#: zlib level 1: sparse disparity maps compress as well as at the default level, and faster.
-_FAST_COMPRESSION = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+#: Sparse disparity maps: no row filter, run-length zlib at level 1 is as small as the default
+#: settings and three times faster.
+_FAST_COMPRESSION = [
+    cv2.IMWRITE_PNG_COMPRESSION, 1,
+    cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE,
+    cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
+]  # fmt: skip
 _IHDR_END = 24  # signature (8) + chunk length (4) + "IHDR" (4) + width (4) + height (4)
+_CHUNK_OVERHEAD = 12  # length (4) + type (4) + CRC (4)
 
 
 def png_size(data: bytes, path: str | Path) -> tuple[int, int]:
@@ -32,6 +39,31 @@ def png_size(data: bytes, path: str | Path) -> tuple[int, int]:
     if width == 0 or height == 0:
         raise InputError(path, f"PNG header gives an empty image ({width}x{height})")
     return int(width), int(height)
+
+
+def check_png_chunks(data: bytes, path: str | Path) -> None:
+    """Check a PNG's structure without inflating it: every chunk complete with a correct CRC-32,
+    IHDR first, image data present, IEND last. Any truncation or flipped byte fails here, as it
+    fails libpng's own checks, at a small fraction of a decode's cost."""
+    png_size(data, path)
+    position, seen_data, end = len(PNG_SIGNATURE), False, len(data)
+    while True:
+        if position + _CHUNK_OVERHEAD > end:
+            raise InputError(path, "PNG does not decode (truncated: no IEND chunk)")
+        (length,) = struct.unpack(">I", data[position : position + 4])
+        kind = data[position + 4 : position + 8]
+        body_end = position + 8 + length
+        if body_end + 4 > end:
+            raise InputError(path, f"PNG does not decode (truncated inside a {kind!r} chunk)")
+        (crc,) = struct.unpack(">I", data[body_end : body_end + 4])
+        if zlib.crc32(data[position + 4 : body_end]) != crc:
+            raise InputError(path, f"PNG does not decode (CRC error in a {kind!r} chunk)")
+        seen_data |= kind == b"IDAT"
+        position = body_end + 4
+        if kind == b"IEND":
+            break
+    if not seen_data:
+        raise InputError(path, "PNG does not decode (no image data)")
 
 
 def decode_png(data: bytes, path: str | Path, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
@@ -51,9 +83,16 @@ def encode_disparity_png(disparity: np.ndarray) -> bytes:
     scaled = np.rint(np.asarray(disparity, dtype=np.float64) * DISPARITY_SCALE)
     if scaled.min(initial=0) < 0 or scaled.max(initial=0) > np.iinfo(np.uint16).max:
         raise ValueError("disparity outside [0, 255.996] px cannot be stored as a KITTI PNG")
-    ok, encoded = cv2.imencode(".png", scaled.astype(np.uint16), _FAST_COMPRESSION)
+    return encode_uint16_png(scaled.astype(np.uint16))
+
+
+def encode_uint16_png(values: np.ndarray) -> bytes:
+    """values (H, W) uint16 -> grey 16-bit PNG bytes."""
+    if values.dtype != np.uint16 or values.ndim != 2:
+        raise ValueError(f"expected an (H, W) uint16 array, got {values.dtype} {values.shape}")
+    ok, encoded = cv2.imencode(".png", values, _FAST_COMPRESSION)
     if not ok:
-        raise RuntimeError("OpenCV failed to encode a disparity PNG")
+        raise RuntimeError("OpenCV failed to encode a 16-bit PNG")
     return encoded.tobytes()
 
 

@@ -118,7 +118,8 @@ def build_shard_task(
     with ShardWriter(path, config) as writer:
         for ref in task.frames:
             try:
-                row = process_frame(read_frame(ref, config.allow_missing_right), config)
+                frame = read_frame(ref, config.allow_missing_right, config.decode_images)
+                row = process_frame(frame, config)
             except Exception as error:  # noqa: BLE001 - every bad frame is recorded, none lost
                 quarantined.append(_quarantine(ref, error))
             else:

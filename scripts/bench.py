@@ -62,7 +62,7 @@ def stage_times(data: Path, config: PipelineConfig) -> dict[str, float]:
     rows = []
     for ref in discover_frames(data):
         start = time.perf_counter()
-        frame = read_frame(ref, config.allow_missing_right)
+        frame = read_frame(ref, config.allow_missing_right, config.decode_images)
         times["read"].append(time.perf_counter() - start)
         outputs: dict = {}
         for stage in STAGES:

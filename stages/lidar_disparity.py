@@ -19,7 +19,7 @@ import numpy as np
 from pipeline.calibration import Calibration
 from pipeline.config import LidarConfig, PipelineConfig
 from pipeline.frame import Frame
-from pipeline.png import DISPARITY_SCALE, MAX_STORABLE_DISPARITY, encode_disparity_png
+from pipeline.png import DISPARITY_SCALE, MAX_STORABLE_DISPARITY, encode_uint16_png
 
 #: The smallest disparity a uint16 PNG keeps distinct from "no measurement", px.
 MIN_STORABLE_DISPARITY = 0.5 / DISPARITY_SCALE
@@ -29,29 +29,35 @@ MIN_STORABLE_DISPARITY = 0.5 / DISPARITY_SCALE
 class SparseDisparity:
     """The sparse disparity of one frame and where its points came from."""
 
-    disparity: np.ndarray  # (H, W) float32 px, 0 = no measurement; quantised as stored (1/256 px)
+    stored: np.ndarray  # (H, W) uint16, round(256 d) as in the PNG, 0 = no measurement
     num_in_image: int  # points in front of the camera whose rounded pixel lies in the image
     num_unstorable: int  # of those, points whose disparity a uint16 PNG cannot hold
     num_bleeding_removed: int  # pixels dropped by the bleeding filter (0 when it is off)
 
+    @property
+    def disparity(self) -> np.ndarray:
+        """(H, W) float32 px, 0 = no measurement, exactly the values the PNG holds."""
+        return self.stored.astype(np.float32) / np.float32(DISPARITY_SCALE)
+
 
 def project_points_to_pixels(
-    points_velo: np.ndarray, calib: Calibration, width: int, height: int, min_depth_m: float
+    rect: np.ndarray, calib: Calibration, width: int, height: int, min_depth_m: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """points (M, 3+) velodyne m -> flat pixel index (K,) int64 (v * W + u), disparity (K,) px.
+    """rect (M, 3) m -> flat pixel index (K,) int64 (v * W + u), disparity (K,) px.
 
     Only points in front of the camera (z > min_depth_m) whose rounded pixel is inside the image.
     """
-    rect, _ = calib.velo_points_in_front(points_velo, min_depth_m)
-    uvd = calib.project_rect_to_uvd(rect)
+    uvd = calib.project_rect_to_uvd(rect[rect[:, 2] > min_depth_m])
     u = np.rint(uvd[:, 0]).astype(np.int64)
     v = np.rint(uvd[:, 1]).astype(np.int64)
     inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
     return v[inside] * width + u[inside], uvd[inside, 2]
 
 
-def nearest_per_pixel(flat_index: np.ndarray, disparity: np.ndarray, size: int) -> np.ndarray:
-    """flat_index (K,), disparity (K,) px -> (size,) float64 map, the largest disparity per pixel.
+def nearest_per_pixel(
+    flat_index: np.ndarray, disparity: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """flat_index (K,), disparity (K,) px -> unique pixels (P,) and their largest disparity (P,).
 
     Sorting by (pixel, -disparity) with a stable sort makes ties and input order irrelevant.
     """
@@ -59,9 +65,7 @@ def nearest_per_pixel(flat_index: np.ndarray, disparity: np.ndarray, size: int) 
     sorted_index = flat_index[order]
     first = np.ones(len(order), dtype=bool)
     first[1:] = sorted_index[1:] != sorted_index[:-1]
-    out = np.zeros(size, dtype=np.float64)
-    out[sorted_index[first]] = disparity[order][first]
-    return out
+    return sorted_index[first], disparity[order][first]
 
 
 def bleeding_mask(disparity: np.ndarray, config: LidarConfig) -> np.ndarray:
@@ -81,23 +85,32 @@ def bleeding_mask(disparity: np.ndarray, config: LidarConfig) -> np.ndarray:
 
 
 def lidar_to_sparse_disparity(
-    points_velo: np.ndarray, calib: Calibration, width: int, height: int, config: LidarConfig
+    points_velo: np.ndarray,
+    calib: Calibration,
+    width: int,
+    height: int,
+    config: LidarConfig,
+    rect: np.ndarray | None = None,
 ) -> SparseDisparity:
-    """points (M, 3+) velodyne m -> the frame's SparseDisparity (see its fields)."""
-    flat_index, disparity = project_points_to_pixels(
-        points_velo, calib, width, height, config.min_depth_m
-    )
+    """points (M, 3+) velodyne m -> the frame's SparseDisparity (see its fields).
+
+    rect: the same points already in rect coordinates (M, 3) m, if the caller has them.
+    """
+    if rect is None:
+        rect = calib.velo_points_to_rect(points_velo)
+    flat_index, disparity = project_points_to_pixels(rect, calib, width, height, config.min_depth_m)
     storable = (disparity >= MIN_STORABLE_DISPARITY) & (disparity <= MAX_STORABLE_DISPARITY)
-    dense = nearest_per_pixel(flat_index[storable], disparity[storable], width * height)
-    quantised = (np.rint(dense * DISPARITY_SCALE) / DISPARITY_SCALE).astype(np.float32)
-    quantised = quantised.reshape(height, width)
+    pixels, nearest = nearest_per_pixel(flat_index[storable], disparity[storable])
+    stored = np.zeros(width * height, dtype=np.uint16)
+    stored[pixels] = np.rint(nearest * DISPARITY_SCALE).astype(np.uint16)
+    stored = stored.reshape(height, width)
     removed = 0
     if config.filter_bleeding:
-        bleeding = bleeding_mask(quantised, config)
+        bleeding = bleeding_mask(stored.astype(np.float32) / np.float32(DISPARITY_SCALE), config)
         removed = int(bleeding.sum())
-        quantised[bleeding] = 0
+        stored[bleeding] = 0
     return SparseDisparity(
-        disparity=quantised,
+        stored=stored,
         num_in_image=int(len(flat_index)),
         num_unstorable=int((~storable).sum()),
         num_bleeding_removed=removed,
@@ -105,13 +118,16 @@ def lidar_to_sparse_disparity(
 
 
 def run(frame: Frame, config: PipelineConfig, upstream: Mapping[str, Any]) -> dict[str, Any]:
-    """Columns disparity_png, num_lidar_in_image, num_lidar_pixels; in memory _disparity."""
+    """Columns disparity_png, num_lidar_in_image, num_lidar_pixels; in memory _disparity (the
+    stored map, (H, W) float32 px) and _rect_points (the whole scan in rect, (M, 3) m)."""
+    rect = frame.calib.velo_points_to_rect(frame.velodyne)
     sparse = lidar_to_sparse_disparity(
-        frame.velodyne, frame.calib, frame.width, frame.height, config.lidar
+        frame.velodyne, frame.calib, frame.width, frame.height, config.lidar, rect
     )
     return {
-        "disparity_png": encode_disparity_png(sparse.disparity),
+        "disparity_png": encode_uint16_png(sparse.stored),
         "num_lidar_in_image": sparse.num_in_image,
-        "num_lidar_pixels": int(np.count_nonzero(sparse.disparity)),
+        "num_lidar_pixels": int(np.count_nonzero(sparse.stored)),
         "_disparity": sparse.disparity,
+        "_rect_points": rect,
     }

@@ -20,13 +20,17 @@ DONT_CARE = "DontCare"
 NO_BOX = -1
 
 
-def count_points_in_boxes(frame: Frame) -> np.ndarray:
-    """(N,) int32 velodyne points inside each label object's 3D box; NO_BOX for DontCare."""
+def count_points_in_boxes(frame: Frame, rect: np.ndarray | None = None) -> np.ndarray:
+    """(N,) int32 velodyne points inside each label object's 3D box; NO_BOX for DontCare.
+
+    rect: the scan already in rect coordinates (M, 3) m, if the caller has it.
+    """
     labels = frame.labels
     counts = np.full(len(labels), NO_BOX, dtype=np.int32)
     real = np.array([t != DONT_CARE for t in labels.type], dtype=bool)
     if real.any():
-        rect = frame.calib.velo_points_to_rect(frame.velodyne)
+        if rect is None:
+            rect = frame.calib.velo_points_to_rect(frame.velodyne)
         inside = points_in_boxes(
             rect, labels.dimensions[real], labels.location[real], labels.rotation_y[real]
         )
@@ -38,5 +42,5 @@ def run(frame: Frame, config: PipelineConfig, upstream: Mapping[str, Any]) -> di
     """Per-object columns objects.difficulty and objects.num_lidar_points."""
     return {
         "objects.difficulty": frame.labels.difficulty(),
-        "objects.num_lidar_points": count_points_in_boxes(frame),
+        "objects.num_lidar_points": count_points_in_boxes(frame, upstream.get("_rect_points")),
     }

@@ -97,3 +97,12 @@ def test_dataset_errors(tmp_path: Path) -> None:
     (tmp_path / "ImageSets" / "train.txt").write_text("\n")
     with pytest.raises(InputError, match="names no frames"):
         discover_frames(tmp_path)
+
+
+def test_full_decode_is_available_and_agrees(stereo_frame: FrameRef) -> None:
+    frame = read_frame(stereo_frame, decode_images=True)
+    assert (frame.width, frame.height) == (1242, 375)
+    _flip_byte(stereo_frame.root / "testing" / "image_2" / "000000.png")
+    for decode in (False, True):
+        with pytest.raises(InputError, match="does not decode"):
+            read_frame(stereo_frame, decode_images=decode)

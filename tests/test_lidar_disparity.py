@@ -89,6 +89,8 @@ def test_nearest_wins_whatever_the_order() -> None:
     expected = np.zeros(50)
     np.maximum.at(expected, index, disparity)
     for order in (np.arange(400), rng.permutation(400), np.arange(400)[::-1]):
-        np.testing.assert_array_equal(
-            nearest_per_pixel(index[order], disparity[order], 50), expected
-        )
+        pixels, nearest = nearest_per_pixel(index[order], disparity[order])
+        dense = np.zeros(50)
+        dense[pixels] = nearest
+        np.testing.assert_array_equal(dense, expected)
+        assert len(np.unique(pixels)) == len(pixels)
