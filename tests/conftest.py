@@ -27,3 +27,17 @@ def cropped_png(path: Path, rows: int) -> bytes:
     ok, data = cv2.imencode(".png", image[:-rows])
     assert ok
     return data.tobytes()
+
+
+#: Frames of the synthetic set shared by the tests (generation costs about 0.8 s a frame).
+SYNTHETIC_FRAMES = 6
+
+
+@pytest.fixture(scope="session")
+def synthetic_kitti(tmp_path_factory) -> Path:
+    """A small synthetic KITTI dataset (seed 0), generated once per test session."""
+    from pipeline.synthetic import generate_synthetic_kitti
+
+    root = tmp_path_factory.mktemp("synthetic_kitti")
+    generate_synthetic_kitti(root, num_frames=SYNTHETIC_FRAMES, seed=0, progress=False)
+    return root
