@@ -12,10 +12,12 @@ RUN_FLAGS := $(if $(DATA),--data $(DATA),--synthetic-frames $(SYNTH_FRAMES)) \
              $(if $(filter 1,$(ALLOW_MISSING_RIGHT)),--allow-missing-right) \
              $(if $(filter 1,$(FILTER_BLEEDING)),--filter-bleeding)
 
-.PHONY: help setup stages test lint format bench clean
+.PHONY: help setup stages stats inspect test lint format bench clean
 
 help:
 	@echo "make stages [DATA=kitti_root] [OUT=out]   build training shards (synthetic set without DATA)"
+	@echo "make stats [SHARDS=out/shards]           anchor coverage table, stats.json and plots"
+	@echo "make inspect FRAME=000123                pictures of one frame from its shard row"
 	@echo "make test                                 lint, format check and the test suite"
 	@echo "make bench                                speed, scaling and memory; writes bench.json"
 
@@ -26,6 +28,13 @@ setup: .venv/.installed
 
 stages: setup
 	$(PY) -m pipeline run --out $(OUT) $(RUN_FLAGS) $(if $(WORKERS),--workers $(WORKERS))
+
+stats: setup
+	$(PY) -m pipeline stats --shards $(SHARDS) --out $(OUT)/stats
+
+FRAME ?= 000000
+inspect: setup
+	$(PY) -m pipeline inspect --shards $(SHARDS) --frame $(FRAME) --out $(OUT)/inspect
 
 lint: setup
 	$(PY) -m ruff check .

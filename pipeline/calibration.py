@@ -189,6 +189,8 @@ class Calibration:
         """
         uvd = np.asarray(uvd, dtype=np.float64)
         flat = uvd.reshape(-1, 3)
+        if not np.all(flat[:, 2] > 0):
+            raise ValueError("uvd_to_rect needs disparities > 0 (d = 0 is infinitely far)")
         u, v, d = flat[:, 0:1], flat[:, 1:2], flat[:, 2:3]
         rows = np.stack(
             [

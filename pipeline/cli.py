@@ -1,4 +1,4 @@
-"""The command line: `python -m pipeline {run,synth} ...` (see --help of each)."""
+"""The command line: `python -m pipeline {run,synth,stats,inspect} ...` (--help of each)."""
 
 from __future__ import annotations
 
@@ -90,6 +90,26 @@ def command_synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def command_stats(args: argparse.Namespace) -> int:
+    from pipeline.stats import format_table, write_stats
+
+    out = Path(args.out) if args.out else Path(args.shards).parent / "stats"
+    stats, written = write_stats(Path(args.shards), out)
+    print(format_table(stats))
+    print("\nwrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
+def command_inspect(args: argparse.Namespace) -> int:
+    from pipeline.inspect import write_inspection
+
+    written = write_inspection(
+        Path(args.shards), args.frame, Path(args.out), split=args.split, object_index=args.object
+    )
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m pipeline", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="log every shard")
@@ -139,6 +159,19 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--frames", type=int, default=32)
     synth.add_argument("--seed", type=int, default=0)
     synth.set_defaults(handler=command_synth)
+
+    stats = commands.add_parser("stats", help="anchor coverage statistics, from shards only")
+    stats.add_argument("--shards", required=True, help="folder of shard files (OUT/shards)")
+    stats.add_argument("--out", help="where stats.json and plots go (default: OUT/stats)")
+    stats.set_defaults(handler=command_stats)
+
+    inspect = commands.add_parser("inspect", help="pictures of one frame from its shard row")
+    inspect.add_argument("--shards", required=True)
+    inspect.add_argument("--frame", required=True, help="frame id, e.g. 000123")
+    inspect.add_argument("--split", help="split, when the id is in several")
+    inspect.add_argument("--object", type=int, help="label row for the occupancy picture")
+    inspect.add_argument("--out", default="inspect", help="folder for the PNGs")
+    inspect.set_defaults(handler=command_inspect)
     return parser  # fmt: skip
 
 
@@ -150,6 +183,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     try:
         return args.handler(args)
-    except (InputError, RunLockError) as error:
+    except (InputError, RunLockError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT

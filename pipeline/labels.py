@@ -13,6 +13,9 @@ import numpy as np
 
 from pipeline.errors import InputError
 
+#: The label type of regions to ignore: a 2D box with filler values, never an object.
+DONT_CARE = "DontCare"
+
 #: Object classes a KITTI label may name.
 KITTI_TYPES = (
     "Car",
@@ -58,11 +61,15 @@ class ObjectLabels:
         return cls((), np.zeros(0), np.zeros(0, np.int8), np.zeros(0), np.zeros((0, 4)),
                    np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))  # fmt: skip
 
+    def is_object(self) -> np.ndarray:
+        """(N,) bool, true for real objects and false for DontCare regions."""
+        return np.array([t != DONT_CARE for t in self.type], dtype=bool)
+
     def difficulty(self) -> np.ndarray:
         """(N,) int8 devkit difficulty: 0 easy, 1 moderate, 2 hard, -1 in no level."""
         height = self.bbox[:, 3] - self.bbox[:, 1]
         # DontCare rows carry -1 fillers that would pass the occlusion and truncation tests.
-        real = np.array([t != "DontCare" for t in self.type], dtype=bool)
+        real = self.is_object()
         level = np.full(len(self), -1, dtype=np.int8)
         # From hardest to easiest, so the easiest level an object meets is the one kept.
         for index in (2, 1, 0):
@@ -116,10 +123,10 @@ def parse_labels(text: str, path: str | Path = "<labels>") -> ObjectLabels:
             ) from None
         if not np.all(np.isfinite(values)):
             raise InputError(path, "label line holds a non-finite number", number)
-        lowest_occlusion = -1 if fields[0] == "DontCare" else 0
+        lowest_occlusion = -1 if fields[0] == DONT_CARE else 0
         if values[1] != int(values[1]) or not lowest_occlusion <= values[1] <= 3:
             raise InputError(path, f"occluded must be 0, 1, 2 or 3, got {fields[2]}", number)
-        if fields[0] != "DontCare" and min(values[7:10]) < 0:
+        if fields[0] != DONT_CARE and min(values[7:10]) < 0:
             raise InputError(path, "object has a negative dimension (h, w, l)", number)
         types.append(fields[0])
         rows.append(values)

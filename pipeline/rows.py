@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.calibration import CALIBRATION_SHAPES, Calibration
 from pipeline.frame import Frame
 
 OBJECT_PREFIX = "objects."
@@ -51,10 +52,7 @@ def frame_row(frame: Frame, outputs: Mapping[str, Any]) -> dict[str, Any]:
         "right_png": frame.right_png,
         "width": frame.width,
         "height": frame.height,
-        "P2": calib.P2.reshape(-1).tolist(),
-        "P3": calib.P3.reshape(-1).tolist(),
-        "R0_rect": calib.R0_rect.reshape(-1).tolist(),
-        "Tr_velo_to_cam": calib.Tr_velo_to_cam.reshape(-1).tolist(),
+        **{key: getattr(calib, key).reshape(-1).tolist() for key in CALIBRATION_SHAPES},
         "fu": calib.fu,
         "fv": calib.fv,
         "cu": calib.cu,
@@ -75,3 +73,12 @@ def frame_row(frame: Frame, outputs: Mapping[str, Any]) -> dict[str, Any]:
             row[key] = _plain(value)
     row["objects"] = objects
     return row
+
+
+def calibration_from_row(row: Mapping[str, Any]) -> Calibration:
+    """The exact Calibration of a shard row (the inverse of what frame_row stores)."""
+    matrices = {
+        key: np.asarray(row[key], dtype=np.float64).reshape(shape)
+        for key, shape in CALIBRATION_SHAPES.items()
+    }
+    return Calibration(**matrices)

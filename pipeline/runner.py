@@ -24,10 +24,16 @@ from pipeline.manifest import inputs_hash as compute_inputs_hash
 from pipeline.rows import frame_row
 from pipeline.shards import ShardWriter
 from schemas.frames import SCHEMA_VERSION
-from stages import lidar_disparity, object_points
+from stages import lidar_disparity, object_points, occupancy, rpn_targets, uvd_boxes
 
 #: The stages, in the order they run; each sees what the earlier ones returned.
-STAGES: tuple[ModuleType, ...] = (lidar_disparity, object_points)
+STAGES: tuple[ModuleType, ...] = (
+    lidar_disparity,
+    object_points,
+    uvd_boxes,
+    rpn_targets,
+    occupancy,
+)
 SHARDS_FOLDER = "shards"
 
 

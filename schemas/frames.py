@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import pyarrow as pa
 
 SCHEMA_NAME = "frames"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 #: Key of the schema-level JSON metadata (versions, configuration and its hash).
 METADATA_KEY = b"stereo_pipeline"
 DESCRIPTION_KEY = b"description"
@@ -50,6 +50,14 @@ OBJECT_FIELDS: tuple[Column, ...] = (
     Column("rotation_y", pa.float64(), "Heading about the rect y axis, rad, [-pi, pi)."),
     Column("difficulty", pa.int8(), "Devkit level: 0 easy, 1 moderate, 2 hard, -1 none."),
     Column("num_lidar_points", pa.int32(), "Velodyne points inside the 3D box (whole scan); -1 for DontCare."),
+    Column("uvd_min", _vector(3), "Cost-volume box minimum (u px, v px, d px) over the 8 projected corners, unpadded; NaN when a corner is < min_corner_depth_m in front (and DontCare)."),
+    Column("uvd_max", _vector(3), "Cost-volume box maximum (u px, v px, d px) over the 8 projected corners, unpadded; NaN as uvd_min."),
+    Column("uvd_center", _vector(3), "Projection (u px, v px, d px) of the 3D centre (x, y - h/2, z); NaN as uvd_min."),
+    Column("in_volume", pa.bool_(), "Object lies in the cost volume: finite box, d range in (0, max_disparity], centre in the image, not DontCare."),
+    Column("best_anchor_iou", pa.float64(), "3D IoU of the object's best anchor (padded boxes); NaN unless matched (in volume, difficulty 0..2, a template of its class)."),
+    Column("occupancy", pa.binary(), "Occupancy RoI: np.packbits of the C-order (d, v, u) R x R x R bool grid over uvd_min..uvd_max, a cell set where a LiDAR pixel lies; null when not in volume.", nullable=True),
+    Column("occupancy_points", pa.int32(), "LiDAR disparity pixels inside uvd_min..uvd_max (0 when not in volume)."),
+    Column("disparity_roi", pa.list_(pa.float32()), "R x R (v, u) C-order grid over the box's u/v extent: mean LiDAR disparity px per cell, 0 where none; null when not in volume.", nullable=True),
 )  # fmt: skip
 
 FRAME_COLUMNS: tuple[Column, ...] = (
@@ -62,8 +70,11 @@ FRAME_COLUMNS: tuple[Column, ...] = (
     Column("height", pa.int32(), "Image height H, px, from the PNG header."),
     Column("P2", _vector(12), "Projection rect -> image 2, (3, 4) row-major."),
     Column("P3", _vector(12), "Projection rect -> image 3, (3, 4) row-major."),
+    Column("P0", _vector(12), "Projection rect -> image 0 (left grey), (3, 4) row-major."),
+    Column("P1", _vector(12), "Projection rect -> image 1 (right grey), (3, 4) row-major."),
     Column("R0_rect", _vector(9), "Rectifying rotation camera 0 -> rect, (3, 3) row-major."),
     Column("Tr_velo_to_cam", _vector(12), "Velodyne -> camera 0 rigid transform, (3, 4) row-major, m."),
+    Column("Tr_imu_to_velo", _vector(12), "IMU -> velodyne rigid transform, (3, 4) row-major, m."),
     Column("fu", pa.float64(), "Horizontal focal length of image 2, px (P2[0,0])."),
     Column("fv", pa.float64(), "Vertical focal length of image 2, px (P2[1,1])."),
     Column("cu", pa.float64(), "Principal point column of image 2, px (P2[0,2])."),
@@ -73,6 +84,12 @@ FRAME_COLUMNS: tuple[Column, ...] = (
     Column("num_lidar_in_image", pa.int32(), "LiDAR points in front of the camera whose rounded pixel is in image 2."),
     Column("num_lidar_pixels", pa.int32(), "Pixels of disparity_png holding a measurement."),
     Column("objects", pa.list_(pa.struct([c.field() for c in OBJECT_FIELDS])), "label_2 objects in file order, DontCare rows kept; empty without labels."),
+    Column("anchor_grid", pa.list_(pa.int32(), 4), "Anchor grid shape (T templates, D levels, Hs, Ws), Hs = ceil(H/s), Ws = ceil(W/s)."),
+    Column("anchor_pos_index", pa.list_(pa.int64()), "Positive anchors, sorted flat index ((t*D + k)*Hs + j)*Ws + i; voxel (k, j, i) is u = s*i + (s-1)/2, v = s*j + (s-1)/2, d = s_d*k px; never k = 0."),
+    Column("anchor_pos_object", pa.list_(pa.int32()), "For each positive anchor, its object: an index into objects."),
+    Column("anchor_pos_box", pa.list_(pa.list_(pa.float32(), 6)), "For each positive anchor, its padded (u, v, d) box (u_min, v_min, d_min, u_max, v_max, d_max) px."),
+    Column("anchor_pos_delta", pa.list_(pa.list_(pa.float32(), 6)), "For each positive anchor, regression targets (du, dv, dd, lu, lv, ld) of pipeline.uvd.encode: centre offsets over anchor extents, log extent ratios."),
+    Column("anchor_ignore_index", pa.list_(pa.int64()), "Ignored anchors (between thresholds, DontCare, neutral classes, unmatched objects), sorted flat index; every other anchor is negative."),
 )  # fmt: skip
 
 #: Columns stored as they are: PNG bytes gain nothing from a second compression.

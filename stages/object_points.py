@@ -16,7 +16,6 @@ from pipeline.boxes3d import points_in_boxes
 from pipeline.config import PipelineConfig
 from pipeline.frame import Frame
 
-DONT_CARE = "DontCare"
 NO_BOX = -1
 
 
@@ -27,7 +26,7 @@ def count_points_in_boxes(frame: Frame, rect: np.ndarray | None = None) -> np.nd
     """
     labels = frame.labels
     counts = np.full(len(labels), NO_BOX, dtype=np.int32)
-    real = np.array([t != DONT_CARE for t in labels.type], dtype=bool)
+    real = labels.is_object()
     if real.any():
         if rect is None:
             rect = frame.calib.velo_points_to_rect(frame.velodyne)

@@ -1,0 +1,119 @@
+"""(u, v, d) boxes in the stereo cost volume: projection of 3D boxes, padding, IoU and encoding.
+
+Conventions, written once here:
+- (u, v, d): u image column px, v image row px, d = u_left - u_right disparity px, all in the
+  full-resolution left image (image 2), pixel centres at integer coordinates (pipeline.calibration
+  owns the projection). Larger d is nearer.
+- A box set is (N, 6) float64 (u_min, v_min, d_min, u_max, v_max, d_max), axis-aligned in (u, v, d).
+  Centres and extents are (N, 3) float64 in the same (u, v, d) order.
+- The (u, v, d) box of a 3D box is the extent of its 8 corners, each projected with P2 for (u, v)
+  and with P2 and P3 for d (corner_extents). A box with a corner less than a given depth in front of
+  the camera (rect z) would project to meaningless or infinite values: its row is NaN instead.
+- Padding: for matching and encoding every d-extent is widened symmetrically about its middle to at
+  least the disparity stride (pad_disparity); a car at 40 m spans under 1 px of disparity. u and v
+  are never padded. IoU and the encoding below expect padded boxes.
+- Encoding (Faster R-CNN in three axes) of a target box g on an anchor a, both padded, with c the
+  centre and e the extent per axis (u, v, d):
+      delta = ((g_c - a_c) / a_e, log(g_e / a_e))    (N, 6) float64 (du, dv, dd, lu, lv, ld),
+  and decode(encode(g, a), a) == g up to rounding: decode is its exact inverse.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.calibration import Calibration
+
+#: Columns of a box set: (u_min, v_min, d_min, u_max, v_max, d_max).
+BOX_COLUMNS = 6
+#: Column of the disparity axis within the (u, v, d) order.
+D_AXIS = 2
+
+
+def check_boxes(boxes: np.ndarray, name: str = "boxes") -> np.ndarray:
+    """boxes (N, 6) -> (N, 6) float64; ValueError naming the bad shape otherwise."""
+    boxes = np.asarray(boxes, dtype=np.float64)
+    if boxes.ndim != 2 or boxes.shape[1] != BOX_COLUMNS:
+        raise ValueError(f"{name} must have shape (N, {BOX_COLUMNS}), got {boxes.shape}")
+    return boxes
+
+
+def centers_extents(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """boxes (N, 6) px -> centres (N, 3) float64 (u, v, d) px and extents (N, 3) float64 px."""
+    boxes = check_boxes(boxes)
+    return (boxes[:, :3] + boxes[:, 3:]) / 2, boxes[:, 3:] - boxes[:, :3]
+
+
+def boxes_from_centers_extents(centers: np.ndarray, extents: np.ndarray) -> np.ndarray:
+    """centres (N, 3) and extents (N, 3) (u, v, d) px -> boxes (N, 6) float64 px."""
+    centers = np.asarray(centers, dtype=np.float64)
+    half = np.asarray(extents, dtype=np.float64) / 2
+    return np.concatenate([centers - half, centers + half], axis=-1)
+
+
+def pad_disparity(boxes: np.ndarray, min_extent: float) -> np.ndarray:
+    """boxes (N, 6) px -> (N, 6) float64 px, each d-extent widened about its middle to >= min_extent
+    px (u, v untouched; NaN rows stay NaN)."""
+    boxes = check_boxes(boxes).copy()
+    d_min, d_max = boxes[:, D_AXIS], boxes[:, D_AXIS + 3]
+    middle = (d_min + d_max) / 2
+    half = np.maximum(d_max - d_min, min_extent) / 2
+    boxes[:, D_AXIS], boxes[:, D_AXIS + 3] = middle - half, middle + half
+    return boxes
+
+
+def pairwise_iou(boxes1: np.ndarray, boxes2: np.ndarray) -> np.ndarray:
+    """boxes1 (N, 6), boxes2 (M, 6) px -> (N, M) float64 3D axis-aligned IoU, sized [N, M].
+
+    0 where the union is empty; NaN where either box is NaN.
+    """
+    boxes1, boxes2 = check_boxes(boxes1, "boxes1"), check_boxes(boxes2, "boxes2")
+    low = np.maximum(boxes1[:, None, :3], boxes2[None, :, :3])
+    high = np.minimum(boxes1[:, None, 3:], boxes2[None, :, 3:])
+    intersection = np.prod(np.clip(high - low, 0, None), axis=-1)
+    volume1 = np.prod(boxes1[:, 3:] - boxes1[:, :3], axis=-1)
+    volume2 = np.prod(boxes2[:, 3:] - boxes2[:, :3], axis=-1)
+    union = volume1[:, None] + volume2[None, :] - intersection
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(union > 0, intersection / union, np.where(np.isnan(union), np.nan, 0.0))
+
+
+def encode(targets: np.ndarray, anchors: np.ndarray) -> np.ndarray:
+    """targets (N, 6), anchors (N, 6) padded px -> (N, 6) float64 deltas (du, dv, dd, lu, lv, ld)
+    as in the module docstring."""
+    target_c, target_e = centers_extents(check_boxes(targets, "targets"))
+    anchor_c, anchor_e = centers_extents(check_boxes(anchors, "anchors"))
+    if target_c.shape != anchor_c.shape:
+        raise ValueError(f"targets {targets.shape} and anchors {anchors.shape} must match")
+    return np.concatenate([(target_c - anchor_c) / anchor_e, np.log(target_e / anchor_e)], axis=1)
+
+
+def decode(deltas: np.ndarray, anchors: np.ndarray) -> np.ndarray:
+    """deltas (N, 6), anchors (N, 6) padded px -> (N, 6) float64 boxes px; inverse of encode."""
+    deltas = check_boxes(deltas, "deltas")
+    anchor_c, anchor_e = centers_extents(check_boxes(anchors, "anchors"))
+    if deltas.shape != anchor_c.shape[:1] + (BOX_COLUMNS,):
+        raise ValueError(f"deltas {deltas.shape} and anchors {anchors.shape} must match")
+    return boxes_from_centers_extents(
+        anchor_c + deltas[:, :3] * anchor_e, anchor_e * np.exp(deltas[:, 3:])
+    )
+
+
+def corner_extents(calib: Calibration, corners: np.ndarray, min_depth_m: float) -> np.ndarray:
+    """corners (N, 8, 3) rect m -> (N, 6) float64 unpadded (u, v, d) boxes px in image 2.
+
+    Rows with a corner less than min_depth_m in front of the camera (rect z) are NaN; only the
+    other rows are projected, so no inf or garbage is ever computed. Corner-major input (a view
+    of an (8, N, 3) array, as AnchorGrid makes) is projected without a copy.
+    """
+    corners = np.asarray(corners, dtype=np.float64)
+    if corners.ndim != 3 or corners.shape[1:] != (8, 3):
+        raise ValueError(f"corners must have shape (N, 8, 3), got {corners.shape}")
+    by_corner = np.moveaxis(corners, 1, 0)  # (8, N, 3)
+    valid = by_corner[:, :, 2].min(axis=0) >= min_depth_m
+    if not valid.all():
+        by_corner = by_corner[:, valid]
+    uvd = calib.project_rect_to_uvd(by_corner.reshape(-1, 3)).reshape(8, -1, 3)
+    boxes = np.full((len(valid), BOX_COLUMNS), np.nan)
+    boxes[valid] = np.concatenate([uvd.min(axis=0), uvd.max(axis=0)], axis=1)
+    return boxes

@@ -1,0 +1,137 @@
+"""Stage: occupancy RoIs, each in-volume object's (u, v, d) box split into R x R x R cells.
+
+The box is the object's unpadded uvd_min .. uvd_max (stages.uvd_boxes), closed on every side.
+R = OccupancyConfig.resolution; cells are in axis order (d, v, u); along each axis a value x
+falls in cell floor((x - min) / (max - min) * R), the max face in cell R - 1. LiDAR pixels are
+the nonzero entries of upstream["_disparity"] ((H, W) float32 px, 0 = no measurement): the pixel
+in row v, column u is the point (u, v, d) with d its value (pixel centres at integer u, v).
+
+| key                      | type             | per object | meaning                              |
+|--------------------------|------------------|------------|--------------------------------------|
+| objects.occupancy        | list, bytes      | R^3/8 B    | np.packbits of the C-order (d, v, u) |
+|                          |                  |            | (R, R, R) bool grid, a cell set when |
+|                          |                  |            | a LiDAR pixel lies in it             |
+| objects.occupancy_points | int32 (N,)       | scalar     | LiDAR pixels inside the box          |
+| objects.disparity_roi    | list, float32    | (R*R,)     | C-order (v, u) R x R grid over the   |
+|                          |                  |            | box's u/v extent: mean disparity px  |
+|                          |                  |            | of the pixels in each cell, at any   |
+|                          |                  |            | d; 0 where none                      |
+
+Objects not in the volume get None (occupancy), 0 points and None (disparity_roi);
+unpack_occupancy inverts the packing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from pipeline.config import PipelineConfig
+from pipeline.frame import Frame
+from stages.uvd_boxes import read_upstream
+
+#: The key of the sparse LiDAR disparity map that an earlier stage leaves in upstream.
+DISPARITY_KEY = "_disparity"
+
+
+def run(frame: Frame, config: PipelineConfig, upstream: Mapping[str, Any]) -> dict[str, Any]:
+    """The per-object occupancy RoIs of the module docstring."""
+    count = len(frame.labels)
+    uvd_min, uvd_max, in_volume = read_upstream(upstream, count)
+    points = lidar_pixels(_read_disparity(upstream, frame))
+    resolution = config.occupancy.resolution
+    occupancy: list[bytes | None] = [None] * count
+    rois: list[np.ndarray | None] = [None] * count
+    inside_counts = np.zeros(count, dtype=np.int32)
+    for n in np.flatnonzero(in_volume):
+        near = points[_row_slice(points, uvd_min[n, 1], uvd_max[n, 1])]
+        near = near[_in_uv_box(near, uvd_min[n], uvd_max[n])]
+        rois[n] = disparity_roi(near, uvd_min[n], uvd_max[n], resolution)
+        cells, inside_counts[n] = occupancy_grid(near, uvd_min[n], uvd_max[n], resolution)
+        occupancy[n] = np.packbits(cells).tobytes()
+    return {
+        "objects.occupancy": occupancy,
+        "objects.occupancy_points": inside_counts,
+        "objects.disparity_roi": rois,
+    }
+
+
+def lidar_pixels(disparity: np.ndarray) -> np.ndarray:
+    """disparity (H, W) px, 0 = none -> (M, 3) float64 (u px, v px, d px) of the valid pixels, in
+    row-major order (sorted by v)."""
+    values = np.asarray(disparity).reshape(-1)
+    flat = np.flatnonzero(values > 0)  # a 1D search: several times faster than a 2D np.nonzero
+    points = np.empty((len(flat), 3))
+    points[:, 1], points[:, 0] = np.divmod(flat, disparity.shape[1])
+    points[:, 2] = values[flat]
+    return points
+
+
+def occupancy_grid(
+    points: np.ndarray, uvd_min: np.ndarray, uvd_max: np.ndarray, resolution: int
+) -> tuple[np.ndarray, int]:
+    """points (M, 3) (u, v, d) px, box uvd_min (3,), uvd_max (3,) px -> (R, R, R) bool (d, v, u)
+    occupied cells, and the number of points inside the box."""
+    inside = np.all((points >= uvd_min) & (points <= uvd_max), axis=1)
+    cells = [_cell_index(points[inside, axis], uvd_min[axis], uvd_max[axis], resolution)
+             for axis in (2, 1, 0)]  # fmt: skip
+    grid = np.zeros((resolution,) * 3, dtype=bool)
+    grid[tuple(cells)] = True
+    return grid, int(inside.sum())
+
+
+def disparity_roi(
+    points: np.ndarray, uvd_min: np.ndarray, uvd_max: np.ndarray, resolution: int
+) -> np.ndarray:
+    """points (M, 3) (u, v, d) px, box px -> (R*R,) float32 C-order (v, u) mean d px, 0 = none;
+    points outside the box's u/v extent are left out, whatever their d."""
+    in_uv = _in_uv_box(points, uvd_min, uvd_max)
+    cell = np.ravel_multi_index(
+        [_cell_index(points[in_uv, axis], uvd_min[axis], uvd_max[axis], resolution)
+         for axis in (1, 0)], (resolution, resolution),
+    )  # fmt: skip
+    sums = np.bincount(cell, weights=points[in_uv, 2], minlength=resolution**2)
+    counts = np.bincount(cell, minlength=resolution**2)
+    return np.where(counts > 0, sums / np.maximum(counts, 1), 0.0).astype(np.float32)
+
+
+def unpack_occupancy(packed: bytes, resolution: int) -> np.ndarray:
+    """packed bytes (objects.occupancy) -> (R, R, R) bool (d, v, u) grid."""
+    bits = np.unpackbits(np.frombuffer(packed, dtype=np.uint8), count=resolution**3)
+    return bits.astype(bool).reshape((resolution,) * 3)
+
+
+def _cell_index(values: np.ndarray, low: float, high: float, resolution: int) -> np.ndarray:
+    """values (M,) in [low, high] px -> (M,) int64 cell in 0 .. R-1 (the high face in the last)."""
+    scale = resolution / max(high - low, np.finfo(np.float64).tiny)
+    return np.clip(np.floor((values - low) * scale), 0, resolution - 1).astype(np.int64)
+
+
+def _row_slice(points: np.ndarray, v_min: float, v_max: float) -> slice:
+    """points (M, 3) px sorted by v -> the slice of them with v_min <= v <= v_max."""
+    v = points[:, 1]
+    return slice(int(np.searchsorted(v, v_min, "left")), int(np.searchsorted(v, v_max, "right")))
+
+
+def _in_uv_box(points: np.ndarray, uvd_min: np.ndarray, uvd_max: np.ndarray) -> np.ndarray:
+    """points (M, 3) px, box px -> (M,) bool, inside the box's closed u/v extent."""
+    return (
+        (points[:, 0] >= uvd_min[0])
+        & (points[:, 0] <= uvd_max[0])
+        & (points[:, 1] >= uvd_min[1])
+        & (points[:, 1] <= uvd_max[1])
+    )
+
+
+def _read_disparity(upstream: Mapping[str, Any], frame: Frame) -> np.ndarray:
+    """upstream -> the (H, W) disparity map px; ValueError naming a missing or bad map."""
+    if DISPARITY_KEY not in upstream:
+        raise ValueError(f"upstream lacks {DISPARITY_KEY!r}: run the LiDAR stage first")
+    disparity = np.asarray(upstream[DISPARITY_KEY])
+    if disparity.shape != (frame.height, frame.width):
+        raise ValueError(
+            f"{DISPARITY_KEY} has shape {disparity.shape}, expected ({frame.height}, {frame.width})"
+        )
+    return disparity
