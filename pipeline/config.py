@@ -34,7 +34,7 @@ class LidarConfig:
 class ShardConfig:
     """Shard files: a fixed list of frames each, in fixed-size row groups."""
 
-    frames_per_shard: int = 64
+    frames_per_shard: int = 32
     row_group_frames: int = 8
     zstd_level: int = 1
 

@@ -15,6 +15,8 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
+from threadpoolctl import threadpool_limits
+
 from pipeline.config import PipelineConfig
 from pipeline.errors import InputError
 from pipeline.frame import Frame
@@ -110,7 +112,24 @@ def build_shard_task(
     force: bool = False,
     on_frame: Callable[[], None] | None = None,
 ) -> ShardOutcome:
-    """Build one shard, or keep it when `previous` says it is current; bad frames quarantined."""
+    """Build one shard, or keep it when `previous` says it is current; bad frames quarantined.
+
+    Numeric libraries run single-threaded here: parallelism comes from running shards side by
+    side, and a multi-threaded BLAS in every worker oversubscribes the cores (two workers ran
+    slower than one on a 2-core machine).
+    """
+    with threadpool_limits(limits=1):
+        return _build_shard(task, config, out_dir, previous, force, on_frame)
+
+
+def _build_shard(
+    task: ShardTask,
+    config: PipelineConfig,
+    out_dir: Path,
+    previous: ShardEntry | None,
+    force: bool,
+    on_frame: Callable[[], None] | None,
+) -> ShardOutcome:
     start = time.perf_counter()
     config_hash = config.config_hash(SCHEMA_VERSION)
     inputs = compute_inputs_hash(task.frames)
