@@ -24,7 +24,7 @@ import numpy as np
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(PROJECT_ROOT))
 
-from pipeline.config import PipelineConfig  # noqa: E402
+from pipeline.config import PipelineConfig, ShardConfig  # noqa: E402
 from pipeline.engine import RunOptions, run_pipeline  # noqa: E402
 from pipeline.kitti import discover_frames, read_frame  # noqa: E402
 from pipeline.rows import frame_row  # noqa: E402
@@ -35,6 +35,7 @@ from stages.lidar_disparity import lidar_to_sparse_disparity  # noqa: E402
 
 KITTI_OBJECT = PROJECT_ROOT.parent / "shared" / "kitti" / "object"
 NAIVE_FRAMES = 3
+BENCH_FRAMES_PER_SHARD = 8
 
 
 def naive_lidar_disparity(points: np.ndarray, calib, width: int, height: int) -> np.ndarray:
@@ -83,11 +84,15 @@ def stage_times(data: Path, config: PipelineConfig) -> dict[str, float]:
 
 
 def end_to_end(data: Path, workers: int) -> dict[str, float]:
-    """Frames per second of a whole run (all stages, shard writing) with this many workers."""
+    """Frames per second of a whole run (all stages, shard writing) with this many workers.
+
+    Shards of BENCH_FRAMES_PER_SHARD frames, so that a small set still has a few shards a core.
+    """
     with tempfile.TemporaryDirectory() as tmp:
         refs = discover_frames(data)
         options = RunOptions(workers=workers, force=True, progress=False)
-        summary = run_pipeline(refs, Path(tmp), PipelineConfig(), options)
+        config = PipelineConfig(shards=ShardConfig(frames_per_shard=BENCH_FRAMES_PER_SHARD))
+        summary = run_pipeline(refs, Path(tmp), config, options)
         return {
             "frames": summary.frames_done,
             "seconds": summary.seconds,

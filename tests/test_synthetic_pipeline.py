@@ -70,3 +70,18 @@ def test_synthetic_shards_hold_every_frame(synthetic_kitti: Path, tmp_path: Path
         assert row["baseline"] == pytest.approx(0.5327, abs=6e-3)
         cars = [o for o in row["objects"] if o["type"] == "Car"]
         assert all(o["num_lidar_points"] >= 0 for o in cars)
+
+
+def test_every_matchable_car_has_a_positive_anchor(synthetic_kitti: Path, tmp_path: Path) -> None:
+    run_pipeline(
+        discover_frames(synthetic_kitti), tmp_path, PipelineConfig(), RunOptions(workers=1)
+    )
+    table = pq.ParquetDataset(sorted((tmp_path / "shards").rglob("*.parquet"))).read()
+    checked = 0
+    for row in table.to_pylist():
+        matched = set(row["anchor_pos_object"])
+        for n, obj in enumerate(row["objects"]):
+            if obj["type"] == "Car" and obj["in_volume"] and obj["difficulty"] >= 0:
+                assert n in matched, f"{row['frame_id']} object {n} has no positive anchor"
+                checked += 1
+    assert checked >= SYNTHETIC_FRAMES  # several Cars a frame
