@@ -49,6 +49,7 @@ test: lint
 
 bench: setup
 	$(PY) scripts/bench.py --json bench.json
+	$(PY) scripts/bench_labels.py
 
 clean:
 	rm -rf $(OUT) .pytest_cache .ruff_cache

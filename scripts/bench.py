@@ -152,7 +152,7 @@ def machine() -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--frames", type=int, default=64, help="repeated real frames")
-    parser.add_argument("--synthetic-frames", type=int, default=32)
+    parser.add_argument("--synthetic-frames", type=int, default=64)
     parser.add_argument("--json", default="bench.json")
     args = parser.parse_args()
     from pipeline.synthetic import generate_synthetic_kitti
