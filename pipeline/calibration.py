@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import InputError
+from pipeline.errors import InputError, read_input_text
 
 #: Every key of a KITTI object calibration file, with the shape of its matrix.
 CALIBRATION_SHAPES: dict[str, tuple[int, int]] = {
@@ -94,13 +94,7 @@ class Calibration:
     @classmethod
     def from_file(cls, path: str | Path) -> Calibration:
         """Read and validate a KITTI calibration file."""
-        try:
-            text = Path(path).read_text()
-        except FileNotFoundError:
-            raise InputError(path, "calibration file is missing") from None
-        except UnicodeDecodeError:
-            raise InputError(path, "calibration file is not text") from None
-        return cls.from_text(text, path)
+        return cls.from_text(read_input_text(path, "calibration file"), path)
 
     def to_text(self) -> str:
         """The KITTI calibration file text for this calibration (%.12e, lossless enough)."""

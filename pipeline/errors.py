@@ -17,3 +17,19 @@ class InputError(ValueError):
         self.line = line
         where = f"{self.path}:{line}" if line is not None else self.path
         super().__init__(f"{where}: {reason}")
+
+
+def read_input_bytes(path: str | Path, what: str) -> bytes:
+    """The bytes of a dataset file; InputError "<what> is missing" when it is not there."""
+    try:
+        return Path(path).read_bytes()
+    except FileNotFoundError:
+        raise InputError(path, f"{what} is missing") from None
+
+
+def read_input_text(path: str | Path, what: str) -> str:
+    """The text of a dataset file; InputError when it is missing or not text."""
+    try:
+        return read_input_bytes(path, what).decode()
+    except UnicodeDecodeError:
+        raise InputError(path, f"{what} is not text") from None

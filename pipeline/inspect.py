@@ -60,6 +60,11 @@ def disparity_overlay(left_bgr: np.ndarray, disparity: np.ndarray) -> np.ndarray
     return out
 
 
+def _corners(obj: dict[str, Any]) -> np.ndarray:
+    """A shard object's 3D box -> (8, 3) corners in rect m (pipeline.boxes3d order)."""
+    return box_corners(obj["dimensions"], obj["location"], obj["rotation_y"])[0]
+
+
 def draw_boxes(image: np.ndarray, row: dict[str, Any]) -> np.ndarray:
     """Project every labelled 3D box with P2 and draw it with its class; DontCare as 2D boxes."""
     calib = calibration_from_row(row)
@@ -69,11 +74,7 @@ def draw_boxes(image: np.ndarray, row: dict[str, Any]) -> np.ndarray:
             x1, y1, x2, y2 = (int(round(v)) for v in obj["bbox"])
             cv2.rectangle(out, (x1, y1), (x2, y2), DONT_CARE_BGR, 1)
             continue
-        corners = box_corners(
-            np.array([obj["dimensions"]]),
-            np.array([obj["location"]]),
-            np.array([obj["rotation_y"]]),
-        )[0]
+        corners = _corners(obj)
         if corners[:, 2].min() <= 0:
             continue
         uv = calib.project_rect_to_uvd(corners)[:, :2]
@@ -102,11 +103,7 @@ def birds_eye(row: dict[str, Any], disparity: np.ndarray, path: Path) -> None:
     for obj in row["objects"]:
         if obj["type"] == DONT_CARE:
             continue
-        corners = box_corners(
-            np.array([obj["dimensions"]]),
-            np.array([obj["location"]]),
-            np.array([obj["rotation_y"]]),
-        )[0]
+        corners = _corners(obj)
         footprint = corners[[0, 1, 2, 3, 0]]
         colour = "tab:green" if obj.get("in_volume") else "tab:orange"
         axes.plot(footprint[:, 0], footprint[:, 2], color=colour, linewidth=1.2)

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from pipeline.calibration import Calibration
-from pipeline.errors import InputError
+from pipeline.errors import InputError, read_input_bytes
 from pipeline.frame import Frame
 from pipeline.labels import ObjectLabels, read_labels
 from pipeline.png import check_png_chunks, decode_png, png_size
@@ -84,16 +84,9 @@ def discover_frames(root: str | Path, splits: tuple[str, ...] | None = None) -> 
     return refs
 
 
-def _read_bytes(path: Path, what: str) -> bytes:
-    try:
-        return path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(path, f"{what} is missing") from None
-
-
 def read_velodyne(path: str | Path) -> np.ndarray:
     """A velodyne .bin file -> (M, 4) float32 (x, y, z m, reflectance) in velodyne coordinates."""
-    data = _read_bytes(Path(path), "velodyne scan")
+    data = read_input_bytes(path, "velodyne scan")
     if len(data) % VELODYNE_ROW_BYTES:
         raise InputError(
             path, f"velodyne file is truncated: {len(data)} bytes is not a multiple of 16"
@@ -110,7 +103,7 @@ def _checked_image(path: Path, what: str, decode: bool) -> tuple[bytes, int, int
     The check verifies every chunk and its CRC-32 (catching truncation and corruption); with
     `decode` the image is also fully decoded, which costs about 10 ms a KITTI image.
     """
-    data = _read_bytes(path, what)
+    data = read_input_bytes(path, what)
     width, height = png_size(data, path)
     check_png_chunks(data, path)
     if decode:

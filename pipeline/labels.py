@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import InputError
+from pipeline.errors import InputError, read_input_text
 
 #: The label type of regions to ignore: a 2D box with filler values, never an object.
 DONT_CARE = "DontCare"
@@ -147,10 +147,4 @@ def parse_labels(text: str, path: str | Path = "<labels>") -> ObjectLabels:
 
 def read_labels(path: str | Path) -> ObjectLabels:
     """Read and parse a label_2 file."""
-    try:
-        text = Path(path).read_text()
-    except FileNotFoundError:
-        raise InputError(path, "label file is missing") from None
-    except UnicodeDecodeError:
-        raise InputError(path, "label file is not text") from None
-    return parse_labels(text, path)
+    return parse_labels(read_input_text(path, "label file"), path)
