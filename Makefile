@@ -5,12 +5,16 @@ DATA    ?=
 SHARDS  ?= $(OUT)/shards
 SYNTH_FRAMES ?= 32
 WORKERS ?=
+EXECUTOR ?= local
+RAY_ADDRESS ?=
 ALLOW_MISSING_RIGHT ?= 0
 FILTER_BLEEDING ?= 0
 
 RUN_FLAGS := $(if $(DATA),--data $(DATA),--synthetic-frames $(SYNTH_FRAMES)) \
              $(if $(filter 1,$(ALLOW_MISSING_RIGHT)),--allow-missing-right) \
-             $(if $(filter 1,$(FILTER_BLEEDING)),--filter-bleeding)
+             $(if $(filter 1,$(FILTER_BLEEDING)),--filter-bleeding) \
+             $(if $(WORKERS),--workers $(WORKERS)) --executor $(EXECUTOR) \
+             $(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS))
 
 .PHONY: help setup stages stats inspect test lint format bench clean
 
@@ -27,7 +31,7 @@ setup: .venv/.installed
 	bash scripts/setup.sh
 
 stages: setup
-	$(PY) -m pipeline run --out $(OUT) $(RUN_FLAGS) $(if $(WORKERS),--workers $(WORKERS))
+	$(PY) -m pipeline run --out $(OUT) $(RUN_FLAGS)
 
 stats: setup
 	$(PY) -m pipeline stats --shards $(SHARDS) --out $(OUT)/stats
