@@ -108,6 +108,9 @@ class OccupancyConfig:
     resolution: int = 16
 
 
+_SECTIONS = ("lidar", "shards", "grid", "anchors", "occupancy")
+
+
 @dataclass(frozen=True)
 class PipelineConfig:
     """Everything that shapes a shard's content."""
@@ -134,6 +137,21 @@ class PipelineConfig:
             separators=(",", ":"),
         )
         return hashlib.sha256(payload.encode()).hexdigest()
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PipelineConfig:
+        """The inverse of to_dict (as recorded in the shard metadata)."""
+        anchors = dict(data["anchors"])
+        anchors["templates"] = tuple(AnchorTemplate(**t) for t in anchors["templates"])
+        anchors["neutral_types"] = tuple(tuple(pair) for pair in anchors["neutral_types"])
+        return cls(
+            lidar=LidarConfig(**data["lidar"]),
+            shards=ShardConfig(**data["shards"]),
+            grid=VolumeGridConfig(**data["grid"]),
+            anchors=AnchorConfig(**anchors),
+            occupancy=OccupancyConfig(**data["occupancy"]),
+            **{k: v for k, v in data.items() if k not in _SECTIONS},
+        )
 
     def replace(self, **changes: Any) -> PipelineConfig:
         """A copy with top-level fields replaced."""

@@ -1,0 +1,169 @@
+"""Training configuration: one frozen, typed object with two presets, loaded from JSON + overrides.
+
+Presets:
+- "tiny": a few channels, one hourglass, small crops: trains on 2 CPU cores in minutes (tests, CI,
+  the synthetic set);
+- "full": PSMNet's sizes (32 channels, three hourglasses, 256 x 512 crops) for a GPU on KITTI.
+Learning-rate stages follow the paper: "pretrain" 0.001 (disparity only), "kitti" 0.0005
+(disparity only), "finetune" 0.0001 (the whole network, detection included).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+DETECTION_MODES = ("none", "rpn", "rpn+header")
+SAMPLING_MODES = ("trilinear", "deep", "deep+select")
+FUSION_MODES = ("none", "2d", "occupancy")
+DETECTION_INPUTS = ("volume", "aggregated")
+LEARNING_RATE_STAGES = {"pretrain": 1e-3, "kitti": 5e-4, "finetune": 1e-4}
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """The stereo object matching network; every part switchable for the paper's ablations."""
+
+    feature_channels: int = 32  # channels of the quarter-resolution features (PSMNet: 32)
+    volume_channels: int = 32  # channels of the 3D cost-volume convolutions
+    hourglasses: int = 3  # stacked 3D hourglasses refining V_init into V
+    max_disparity: int = 192  # px; D = max_disparity / stride levels in the volume
+    stride: int = 4  # spatial and disparity stride of the volume (must match the shards' grid)
+    num_templates: int = 2  # anchor templates per voxel (must match the shards' anchor_grid)
+    detection: str = "rpn+header"  # one of DETECTION_MODES; "none" is plain PSMNet
+    sampling: str = "deep+select"  # one of SAMPLING_MODES (RoISelect)
+    fusion: str = "occupancy"  # one of FUSION_MODES
+    detect_on: str = "volume"  # one of DETECTION_INPUTS: V, or the aggregated volume
+    roi_size: int = 16  # R: RoIs are sampled onto R x R x R grids
+    pre_nms_proposals: int = 256  # top-scoring anchors decoded per image before NMS
+    proposals: int = 32  # K proposals kept per image after 3D NMS
+    nms_iou: float = 0.7
+
+    def __post_init__(self) -> None:
+        choices = {"detection": DETECTION_MODES, "sampling": SAMPLING_MODES,
+                   "fusion": FUSION_MODES, "detect_on": DETECTION_INPUTS}  # fmt: skip
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"network.{name} must be one of {allowed}")
+        if self.max_disparity % self.stride:
+            raise ValueError("network.max_disparity must be a multiple of network.stride")
+
+    @property
+    def num_disparities(self) -> int:
+        """D, the disparity levels of the cost volume."""
+        return self.max_disparity // self.stride
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that shapes a training run."""
+
+    preset: str = "full"
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    crop_height: int = 256  # px, multiple of 16 (and of the stride: anchor indices stay exact)
+    crop_width: int = 512
+    batch_size: int = 2  # per rank
+    epochs: int = 20
+    lr_stage: str = "finetune"  # one of LEARNING_RATE_STAGES
+    learning_rate: float | None = None  # None: the stage's rate
+    lr_decay_epochs: tuple[int, ...] = ()  # epochs after which the rate is halved
+    rpn_anchors_per_image: int = 256  # sampled anchor minibatch for L_rpn
+    rpn_positive_fraction: float = 0.5
+    header_positive_iou: float = 0.5  # proposal-to-object IoU for a positive header target
+    header_weight: float = 2.0  # L = L_disp + L_rpn + header_weight * L_header
+    disparity_output_weights: tuple[float, ...] = (0.5, 0.7, 1.0)  # PSMNet's intermediate outputs
+    checkpoint_every: int = 200  # steps
+    seed: int = 0
+    num_workers: int = 2  # DataLoader workers per rank
+    val_frames: int = 8  # held-out frames scored for disparity EPE after training
+
+    def __post_init__(self) -> None:
+        if self.lr_stage not in LEARNING_RATE_STAGES:
+            raise ValueError(f"lr_stage must be one of {tuple(LEARNING_RATE_STAGES)}")
+        for name in ("crop_height", "crop_width"):
+            if getattr(self, name) % 16:
+                raise ValueError(f"{name} must be a multiple of 16")
+
+    @property
+    def lr(self) -> float:
+        """The initial learning rate."""
+        return self.learning_rate or LEARNING_RATE_STAGES[self.lr_stage]
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+TINY = TrainConfig(
+    preset="tiny",
+    network=NetworkConfig(
+        feature_channels=8,
+        volume_channels=8,
+        hourglasses=1,
+        roi_size=8,
+        pre_nms_proposals=64,
+        proposals=8,
+    ),
+    crop_height=128,
+    crop_width=256,
+    batch_size=2,
+    epochs=12,
+    lr_stage="pretrain",
+    checkpoint_every=100,
+)
+FULL = TrainConfig()
+PRESETS = {"tiny": TINY, "full": FULL}
+
+
+def _coerce(text: str, current: Any) -> Any:
+    """Parse an override's text into the type of the value it replaces."""
+    if isinstance(current, bool):
+        if text.lower() not in ("true", "false", "1", "0"):
+            raise ValueError(f"expected true or false, got {text!r}")
+        return text.lower() in ("true", "1")
+    if isinstance(current, tuple):
+        return tuple(json.loads(text))
+    if current is None:
+        return json.loads(text)
+    return type(current)(text)
+
+
+def with_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
+    """Apply "key=value" overrides; nested keys as "network.fusion=2d"."""
+    for override in overrides:
+        key, sep, text = override.partition("=")
+        if not sep:
+            raise ValueError(f"override {override!r} is not key=value")
+        path = key.split(".")
+        if path[0] == "network" and len(path) == 2:
+            network = config.network
+            if not hasattr(network, path[1]):
+                raise ValueError(f"unknown setting {key!r}")
+            value = _coerce(text, getattr(network, path[1]))
+            config = dataclasses.replace(
+                config, network=dataclasses.replace(network, **{path[1]: value})
+            )
+        elif len(path) == 1 and hasattr(config, key) and key != "network":
+            config = dataclasses.replace(config, **{key: _coerce(text, getattr(config, key))})
+        else:
+            raise ValueError(f"unknown setting {key!r}")
+    return config
+
+
+def load_config(path: str | Path | None, preset: str, overrides: list[str]) -> TrainConfig:
+    """A preset, then the settings of a JSON config file (if any), then the overrides."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose from {tuple(PRESETS)}")
+    config = PRESETS[preset]
+    if path is not None:
+        data = json.loads(Path(path).read_text())
+        network = data.pop("network", {})
+        flat = [f"{k}={json.dumps(v) if not isinstance(v, str) else v}" for k, v in data.items()]
+        flat += [
+            f"network.{k}={json.dumps(v) if not isinstance(v, str) else v}"
+            for k, v in network.items()
+        ]
+        config = with_overrides(config, flat)
+    return with_overrides(config, overrides)
