@@ -16,12 +16,13 @@ RUN_FLAGS := $(if $(DATA),--data $(DATA),--synthetic-frames $(SYNTH_FRAMES)) \
              $(if $(WORKERS),--workers $(WORKERS)) --executor $(EXECUTOR) \
              $(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS))
 
-.PHONY: help setup stages stats inspect test lint format bench clean
+.PHONY: help setup stages stats inspect train test lint format bench clean
 
 help:
 	@echo "make stages [DATA=kitti_root] [OUT=out]   build training shards (synthetic set without DATA)"
 	@echo "make stats [SHARDS=out/shards]           anchor coverage table, stats.json and plots"
 	@echo "make inspect FRAME=000123                pictures of one frame from its shard row"
+	@echo "make train [SHARDS=...] [PRESET=tiny|full] [ARGS='key=value ...']  train the model"
 	@echo "make test                                 lint, format check and the test suite"
 	@echo "make bench                                speed, scaling and memory; writes bench.json"
 
@@ -35,6 +36,17 @@ stages: setup
 
 stats: setup
 	$(PY) -m pipeline stats --shards $(SHARDS) --out $(OUT)/stats
+
+PRESET    ?= tiny
+TRAIN_OUT ?= $(OUT)/train
+CONFIG    ?=
+# Without SHARDS, train on the shards `make stages` makes (building them first if needed).
+train: setup $(if $(filter $(OUT)/shards,$(SHARDS)),$(OUT)/shards/_SUCCESS)
+	$(PY) -m model.train --shards $(SHARDS) --out $(TRAIN_OUT) --preset $(PRESET) \
+	    $(if $(CONFIG),--config $(CONFIG)) $(if $(RESUME),--resume) $(ARGS)
+
+$(OUT)/shards/_SUCCESS:
+	$(MAKE) stages
 
 FRAME ?= 000000
 inspect: setup

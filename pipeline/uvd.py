@@ -16,9 +16,18 @@ Conventions, written once here:
   centre and e the extent per axis (u, v, d):
       delta = ((g_c - a_c) / a_e, log(g_e / a_e))    (N, 6) float64 (du, dv, dd, lu, lv, ld),
   and decode(encode(g, a), a) == g up to rounding: decode is its exact inverse.
+- Arrays: check_boxes, centers_extents, boxes_from_centers_extents, pad_disparity, pairwise_iou,
+  encode and decode take numpy arrays (computed in float64) or torch tensors (the trainer's,
+  differentiable, keeping their floating dtype and device; integer tensors become float64). Where
+  one argument is a tensor the others are converted to its dtype and device. This module never
+  imports torch: a tensor can only exist once the caller has imported it.
 """
 
 from __future__ import annotations
+
+import sys
+from types import ModuleType
+from typing import Any
 
 import numpy as np
 
@@ -30,36 +39,75 @@ BOX_COLUMNS = 6
 D_AXIS = 2
 
 
+def _namespace(*arrays: Any) -> ModuleType:
+    """torch where one of the arrays is a torch.Tensor, numpy otherwise."""
+    torch = sys.modules.get("torch")
+    if torch is not None and any(isinstance(a, torch.Tensor) for a in arrays):
+        return torch
+    return np
+
+
+def _as_arrays(*arrays: Any) -> tuple[Any, ...]:
+    """Numpy arrays unchanged; with a tensor among them, all as tensors of the first tensor's
+    floating dtype (float64 for an integer tensor) and device."""
+    xp = _namespace(*arrays)
+    if xp is np:
+        return arrays
+    ref = next(a for a in arrays if isinstance(a, xp.Tensor))
+    dtype = ref.dtype if ref.is_floating_point() else xp.float64
+    return tuple(xp.as_tensor(a, dtype=dtype, device=ref.device) for a in arrays)
+
+
+def _with_columns(boxes: Any, columns: dict[int, Any]) -> Any:
+    """boxes (N, 6) -> a copy with the given columns (N,) replaced (a new tensor for torch, so
+    that gradients flow through the replacements)."""
+    if _namespace(boxes) is np:
+        boxes = boxes.copy()
+        for column, values in columns.items():
+            boxes[:, column] = values
+        return boxes
+    parts = list(boxes.unbind(1))
+    for column, values in columns.items():
+        parts[column] = values
+    return _namespace(boxes).stack(parts, dim=1)
+
+
 def check_boxes(boxes: np.ndarray, name: str = "boxes") -> np.ndarray:
-    """boxes (N, 6) -> (N, 6) float64; ValueError naming the bad shape otherwise."""
-    boxes = np.asarray(boxes, dtype=np.float64)
+    """boxes (N, 6) -> (N, 6) float64 (a tensor: floating, see the module docstring); ValueError
+    naming the bad shape otherwise."""
+    (boxes,) = _as_arrays(boxes)
+    if _namespace(boxes) is np:
+        boxes = np.asarray(boxes, dtype=np.float64)
     if boxes.ndim != 2 or boxes.shape[1] != BOX_COLUMNS:
-        raise ValueError(f"{name} must have shape (N, {BOX_COLUMNS}), got {boxes.shape}")
+        raise ValueError(f"{name} must have shape (N, {BOX_COLUMNS}), got {tuple(boxes.shape)}")
     return boxes
 
 
 def centers_extents(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """boxes (N, 6) px -> centres (N, 3) float64 (u, v, d) px and extents (N, 3) float64 px."""
+    """boxes (N, 6) px -> centres (N, 3) float64 (u, v, d) px and extents (N, 3) float64 px (a
+    tensor keeps its dtype)."""
     boxes = check_boxes(boxes)
     return (boxes[:, :3] + boxes[:, 3:]) / 2, boxes[:, 3:] - boxes[:, :3]
 
 
 def boxes_from_centers_extents(centers: np.ndarray, extents: np.ndarray) -> np.ndarray:
     """centres (N, 3) and extents (N, 3) (u, v, d) px -> boxes (N, 6) float64 px."""
-    centers = np.asarray(centers, dtype=np.float64)
-    half = np.asarray(extents, dtype=np.float64) / 2
-    return np.concatenate([centers - half, centers + half], axis=-1)
+    centers, extents = _as_arrays(centers, extents)
+    xp = _namespace(centers)
+    if xp is np:
+        centers, extents = np.asarray(centers, np.float64), np.asarray(extents, np.float64)
+    half = extents / 2
+    return xp.concatenate([centers - half, centers + half], axis=-1)
 
 
 def pad_disparity(boxes: np.ndarray, min_extent: float) -> np.ndarray:
     """boxes (N, 6) px -> (N, 6) float64 px, each d-extent widened about its middle to >= min_extent
     px (u, v untouched; NaN rows stay NaN)."""
-    boxes = check_boxes(boxes).copy()
+    boxes = check_boxes(boxes)
     d_min, d_max = boxes[:, D_AXIS], boxes[:, D_AXIS + 3]
     middle = (d_min + d_max) / 2
-    half = np.maximum(d_max - d_min, min_extent) / 2
-    boxes[:, D_AXIS], boxes[:, D_AXIS + 3] = middle - half, middle + half
-    return boxes
+    half = _namespace(boxes).clip(d_max - d_min, min_extent, None) / 2
+    return _with_columns(boxes, {D_AXIS: middle - half, D_AXIS + 3: middle + half})
 
 
 def pairwise_iou(boxes1: np.ndarray, boxes2: np.ndarray) -> np.ndarray:
@@ -67,35 +115,47 @@ def pairwise_iou(boxes1: np.ndarray, boxes2: np.ndarray) -> np.ndarray:
 
     0 where the union is empty; NaN where either box is NaN.
     """
+    boxes1, boxes2 = _as_arrays(boxes1, boxes2)
     boxes1, boxes2 = check_boxes(boxes1, "boxes1"), check_boxes(boxes2, "boxes2")
-    low = np.maximum(boxes1[:, None, :3], boxes2[None, :, :3])
-    high = np.minimum(boxes1[:, None, 3:], boxes2[None, :, 3:])
-    intersection = np.prod(np.clip(high - low, 0, None), axis=-1)
-    volume1 = np.prod(boxes1[:, 3:] - boxes1[:, :3], axis=-1)
-    volume2 = np.prod(boxes2[:, 3:] - boxes2[:, :3], axis=-1)
+    xp = _namespace(boxes1)
+    low = xp.maximum(boxes1[:, None, :3], boxes2[None, :, :3])
+    high = xp.minimum(boxes1[:, None, 3:], boxes2[None, :, 3:])
+    intersection = xp.prod(xp.clip(high - low, 0, None), axis=-1)
+    volume1 = xp.prod(boxes1[:, 3:] - boxes1[:, :3], axis=-1)
+    volume2 = xp.prod(boxes2[:, 3:] - boxes2[:, :3], axis=-1)
     union = volume1[:, None] + volume2[None, :] - intersection
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(union > 0, intersection / union, np.where(np.isnan(union), np.nan, 0.0))
+    positive = union > 0
+    # Dividing by 1 where the union is empty keeps torch's gradients finite.
+    ratio = intersection / xp.where(positive, union, 1.0)
+    return xp.where(positive, ratio, xp.where(xp.isnan(union), union, 0.0))
 
 
 def encode(targets: np.ndarray, anchors: np.ndarray) -> np.ndarray:
     """targets (N, 6), anchors (N, 6) padded px -> (N, 6) float64 deltas (du, dv, dd, lu, lv, ld)
     as in the module docstring."""
+    targets, anchors = _as_arrays(targets, anchors)
+    xp = _namespace(targets)
     target_c, target_e = centers_extents(check_boxes(targets, "targets"))
     anchor_c, anchor_e = centers_extents(check_boxes(anchors, "anchors"))
     if target_c.shape != anchor_c.shape:
-        raise ValueError(f"targets {targets.shape} and anchors {anchors.shape} must match")
-    return np.concatenate([(target_c - anchor_c) / anchor_e, np.log(target_e / anchor_e)], axis=1)
+        raise ValueError(
+            f"targets {tuple(targets.shape)} and anchors {tuple(anchors.shape)} must match"
+        )
+    return xp.concatenate([(target_c - anchor_c) / anchor_e, xp.log(target_e / anchor_e)], axis=1)
 
 
 def decode(deltas: np.ndarray, anchors: np.ndarray) -> np.ndarray:
     """deltas (N, 6), anchors (N, 6) padded px -> (N, 6) float64 boxes px; inverse of encode."""
+    deltas, anchors = _as_arrays(deltas, anchors)
+    xp = _namespace(deltas)
     deltas = check_boxes(deltas, "deltas")
     anchor_c, anchor_e = centers_extents(check_boxes(anchors, "anchors"))
-    if deltas.shape != anchor_c.shape[:1] + (BOX_COLUMNS,):
-        raise ValueError(f"deltas {deltas.shape} and anchors {anchors.shape} must match")
+    if tuple(deltas.shape) != (anchor_c.shape[0], BOX_COLUMNS):
+        raise ValueError(
+            f"deltas {tuple(deltas.shape)} and anchors {tuple(anchors.shape)} must match"
+        )
     return boxes_from_centers_extents(
-        anchor_c + deltas[:, :3] * anchor_e, anchor_e * np.exp(deltas[:, 3:])
+        anchor_c + deltas[:, :3] * anchor_e, anchor_e * xp.exp(deltas[:, 3:])
     )
 
 

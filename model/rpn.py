@@ -1,0 +1,130 @@
+"""The 3D-RPN on the cost volume and its proposals, in (u, v, d) with pipeline.anchors' anchors.
+
+Per voxel (k, j, i) and template t the head predicts an objectness logit and the 6 deltas of
+pipeline.uvd.encode, on the same (T, D, Hs, Ws) grid as the batch's anchor_labels. Proposals, per
+image (Faster R-CNN): the pre_nms_proposals best-scoring anchors among those with a box (k >= 1,
+valid: AnchorGrid.valid_columns), decoded with pipeline.uvd.decode against AnchorGrid.boxes,
+padded to a d-extent of at least the disparity stride (pipeline.uvd.pad_disparity), greedy
+axis-aligned 3D NMS at nms_iou (pipeline.uvd.pairwise_iou), the best `proposals` kept. Proposals
+carry no gradient.
+
+The anchor grid of a crop comes from the crop's P2 and P3 alone (pipeline.anchors), so the
+calibration built here fills the other matrices with placeholders: P0 = P1 = P2,
+R0_rect = I, Tr_velo_to_cam = Tr_imu_to_velo = [I | 0]; none of them is used.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+from model.config import NetworkConfig
+from pipeline.anchors import AnchorGrid
+from pipeline.calibration import Calibration
+from pipeline.config import PipelineConfig
+from pipeline.uvd import BOX_COLUMNS, decode, pad_disparity, pairwise_iou
+
+#: Standard deviation of the initial output convolutions (Faster R-CNN's RPN).
+OUTPUT_INIT_STD = 0.01
+#: Predicted log-extent deltas are clamped to this before decoding (detectron2's
+#: log(1000 / 16)), so one wild prediction cannot overflow exp.
+MAX_LOG_DELTA = math.log(1000.0 / 16)
+#: Placeholder rotation and transforms of a crop's calibration (unused by the anchors).
+_IDENTITY_3X3 = np.eye(3)
+_IDENTITY_3X4 = np.eye(3, 4)
+
+
+class RPNHead(nn.Module):
+    """3x3x3 convolution and ReLU, then 1x1x1 objectness and delta convolutions per template."""
+
+    def __init__(self, in_channels: int, hidden: int, templates: int) -> None:
+        super().__init__()
+        self.templates = templates
+        self.conv = nn.Sequential(nn.Conv3d(in_channels, hidden, 3, 1, 1), nn.ReLU(inplace=True))
+        self.objectness = nn.Conv3d(hidden, templates, 1)
+        self.deltas = nn.Conv3d(hidden, templates * BOX_COLUMNS, 1)
+
+    def reset_parameters(self) -> None:
+        """Small normal output weights and zero biases (Faster R-CNN)."""
+        for conv in (self.objectness, self.deltas):
+            nn.init.normal_(conv.weight, std=OUTPUT_INIT_STD)
+            nn.init.zeros_(conv.bias)
+
+    def forward(self, volume: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """volume (B, c, D, Hs, Ws) -> logits (B, T, D, Hs, Ws) float32 and deltas
+        (B, T, D, Hs, Ws, 6) float32 (du, dv, dd, lu, lv, ld) of pipeline.uvd.encode."""
+        hidden = self.conv(volume)
+        batch, _, depth, rows, cols = volume.shape
+        deltas = self.deltas(hidden).view(batch, self.templates, BOX_COLUMNS, depth, rows, cols)
+        return self.objectness(hidden), deltas.permute(0, 1, 3, 4, 5, 2)
+
+
+def crop_calibration(P2: np.ndarray, P3: np.ndarray) -> Calibration:
+    """P2, P3 (3, 4) float64 of a crop -> a Calibration for its anchors (placeholders above)."""
+    P2, P3 = np.asarray(P2, np.float64), np.asarray(P3, np.float64)
+    return Calibration(P0=P2, P1=P2, P2=P2, P3=P3, R0_rect=_IDENTITY_3X3,
+                       Tr_velo_to_cam=_IDENTITY_3X4, Tr_imu_to_velo=_IDENTITY_3X4)  # fmt: skip
+
+
+def crop_anchor_grids(
+    P2: torch.Tensor, P3: torch.Tensor, height: int, width: int, config: PipelineConfig
+) -> list[AnchorGrid]:
+    """P2, P3 (B, 3, 4) float64 crop projections -> B anchor grids of H x W px crops."""
+    P2, P3 = P2.detach().cpu().numpy(), P3.detach().cpu().numpy()
+    return [AnchorGrid.for_image(crop_calibration(p2, p3), height, width, config)
+            for p2, p3 in zip(P2, P3, strict=True)]  # fmt: skip
+
+
+def valid_anchors(grid: AnchorGrid) -> np.ndarray:
+    """-> (T, D, 1, Ws) bool: anchors with a box (k >= 1 and valid), broadcast over rows."""
+    valid = np.stack([grid.valid_columns(t) for t in range(len(grid.templates))])
+    valid[:, 0] = False
+    return valid[:, :, None, :]
+
+
+def nms(boxes: torch.Tensor, threshold: float, keep: int) -> torch.Tensor:
+    """boxes (n, 6) padded px, sorted best first -> (m,) int64 indices of at most `keep` boxes:
+    greedy, dropping each box whose IoU with a kept one exceeds threshold."""
+    iou = pairwise_iou(boxes, boxes).cpu().numpy()
+    suppressed = np.zeros(len(boxes), dtype=bool)
+    kept: list[int] = []
+    for n in range(len(boxes)):
+        if suppressed[n]:
+            continue
+        kept.append(n)
+        if len(kept) == keep:
+            break
+        suppressed |= iou[n] > threshold
+    return torch.as_tensor(kept, dtype=torch.int64, device=boxes.device)
+
+
+@torch.no_grad()
+def propose(
+    logits: torch.Tensor, deltas: torch.Tensor, grids: list[AnchorGrid], config: NetworkConfig
+) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    """logits (B, T, D, Hs, Ws), deltas (B, T, D, Hs, Ws, 6) -> per image proposals (K, 6)
+    float32 padded (u, v, d) px boxes of the crop and their logits (K,), best first (float32 also
+    under autocast: bfloat16 would round u to 8 px)."""
+    logits, deltas = logits.float(), deltas.float()
+    boxes_out, scores_out = [], []
+    for b, grid in enumerate(grids):
+        if tuple(logits.shape[1:]) != grid.shape:
+            raise ValueError(
+                f"rpn_logits grid {tuple(logits.shape[1:])} != anchor grid {grid.shape}"
+            )
+        valid = torch.from_numpy(valid_anchors(grid)).to(logits.device)
+        scores = logits[b].masked_fill(~valid, -math.inf).reshape(-1)
+        count = min(config.pre_nms_proposals, int(valid.sum()) * grid.shape[2])
+        top_scores, top = scores.topk(count)
+        anchors = torch.as_tensor(grid.boxes(top.cpu().numpy()), dtype=torch.float32)
+        chosen = deltas[b].reshape(-1, BOX_COLUMNS)[top]
+        chosen = torch.cat([chosen[:, :3], chosen[:, 3:].clamp(max=MAX_LOG_DELTA)], dim=1)
+        boxes = pad_disparity(decode(chosen, anchors.to(deltas.device)),
+                              grid.grid.disparity_stride)  # fmt: skip
+        kept = nms(boxes, config.nms_iou, config.proposals)
+        boxes_out.append(boxes[kept])
+        scores_out.append(top_scores[kept])
+    return boxes_out, scores_out

@@ -1,0 +1,290 @@
+"""`make train` / `python -m model.train`: train the stereo object matching network on shards.
+
+    python -m model.train --shards OUT/shards --out RUN [--preset tiny|full] [--config FILE]
+                          [--resume] [key=value ...]
+    torchrun --nproc_per_node N -m model.train ...      (DDP: NCCL on GPUs, gloo on CPUs)
+
+One step, in this order: next batch -> to device -> forward (bf16 autocast on CUDA) -> losses ->
+backward (DDP all-reduces gradients) -> optimizer step -> hooks (metrics.jsonl line, progress bar,
+checkpoint every `checkpoint_every` steps). The scheduler steps once an epoch. A run writes
+RUN/checkpoint.pt (atomically), RUN/metrics.jsonl, RUN/loss_curve.png and RUN/summary.json
+(disparity end-point error on held-out frames before and after training).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import logging
+import os
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from model.batch import to_device
+from model.checkpoint import (
+    CHECKPOINT_NAME,
+    load_checkpoint,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
+from model.config import TrainConfig, load_config
+from model.data import ShardDataset, make_loader
+from model.losses import compute_losses
+from model.network import StereoObjectMatchingNet
+from model.plots import plot_loss_curve
+from model.validate import endpoint_error
+
+log = logging.getLogger("model.train")
+METRICS_NAME = "metrics.jsonl"
+SUMMARY_NAME = "summary.json"
+TRAIN_SPLITS = ("train", "training")
+VAL_SPLITS = ("val",)
+#: Learning-rate decay factor at each of TrainConfig.lr_decay_epochs.
+LR_DECAY = 0.5
+
+
+@dataclass(frozen=True)
+class Distributed:
+    """This process's place in a (possibly single-process) run."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed() -> Distributed:
+    """Join the process group torchrun describes in the environment, if any."""
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    if world_size == 1:
+        return Distributed()
+    backend = "nccl" if torch.cuda.is_available() else "gloo"
+    dist.init_process_group(backend=backend)
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    if torch.cuda.is_available():
+        torch.cuda.set_device(local_rank)
+    return Distributed(dist.get_rank(), dist.get_world_size(), local_rank)
+
+
+def shard_files(shards: Path, splits: Sequence[str]) -> list[Path]:
+    """The shard files of the given splits, sorted."""
+    files = sorted(p for split in splits for p in (shards / split).glob("*.parquet"))
+    return files
+
+
+class Trainer:
+    """The model, its optimizer and data, and the loop that trains them."""
+
+    def __init__(
+        self, config: TrainConfig, shards: Path, out_dir: Path, place: Distributed
+    ) -> None:
+        self.config, self.out_dir, self.place = config, out_dir, place
+        self.device = (
+            torch.device("cuda", place.local_rank)
+            if torch.cuda.is_available()
+            else torch.device("cpu")
+        )
+        train_files = shard_files(shards, TRAIN_SPLITS)
+        if not train_files:
+            raise FileNotFoundError(f"no training shards under {shards}/{{train,training}}/")
+        self.val_files = shard_files(shards, VAL_SPLITS)
+        self.dataset = ShardDataset(
+            train_files, config, rank=place.rank, world_size=place.world_size, train=True
+        )
+        # One loader for the whole run: its workers persist and read the epoch from shared memory.
+        self.loader = make_loader(self.dataset, config)
+        torch.manual_seed(config.seed)
+        network = StereoObjectMatchingNet(config.network, self.dataset.pipeline_config)
+        self.network = network.to(self.device)
+        self.model: torch.nn.Module = self.network
+        if place.world_size > 1:
+            self.model = torch.nn.parallel.DistributedDataParallel(
+                self.network,
+                device_ids=[place.local_rank] if self.device.type == "cuda" else None,
+                find_unused_parameters=config.network.detection != "none",
+            )
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.lr)
+        self.scheduler = torch.optim.lr_scheduler.MultiStepLR(
+            self.optimizer, milestones=list(config.lr_decay_epochs), gamma=LR_DECAY
+        )
+        self.step = 0
+        self.epoch = 0
+        self.step_in_epoch = 0
+
+    # ------------------------------------------------------------------ one step
+    def train_step(self, batch: dict[str, Any]) -> dict[str, float]:
+        """Forward, losses, backward and an optimizer step on one batch; returns the losses."""
+        self.model.train()
+        batch = to_device(batch, self.device)
+        with torch.autocast(
+            device_type=self.device.type, dtype=torch.bfloat16, enabled=self.device.type == "cuda"
+        ):
+            outputs = self.model(batch)
+            losses = compute_losses(outputs, batch, self.config)
+        self.optimizer.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        self.optimizer.step()
+        return {name: float(value.detach()) for name, value in losses.items()}
+
+    # ------------------------------------------------------------------ state
+    def state(self) -> dict[str, Any]:
+        return {
+            "model": self.network.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "rng": rng_state(),
+            "step": self.step,
+            "epoch": self.epoch,
+            "step_in_epoch": self.step_in_epoch,
+            "config": self.config.to_dict(),
+        }
+
+    def save(self) -> None:
+        if self.place.is_main:
+            save_checkpoint(self.out_dir / CHECKPOINT_NAME, self.state())
+
+    def resume(self) -> None:
+        """Continue from OUT/checkpoint.pt: weights, optimizer, scheduler, RNG, data position."""
+        payload = load_checkpoint(self.out_dir / CHECKPOINT_NAME)
+        self.network.load_state_dict(payload["model"])
+        self.optimizer.load_state_dict(payload["optimizer"])
+        self.scheduler.load_state_dict(payload["scheduler"])
+        set_rng_state(payload["rng"])
+        self.step, self.epoch = payload["step"], payload["epoch"]
+        self.step_in_epoch = payload["step_in_epoch"]
+        _keep_metrics_until(self.out_dir / METRICS_NAME, self.step)
+
+    # ------------------------------------------------------------------ the loop
+    def total_steps(self, max_steps: int | None = None) -> int:
+        """Steps of the whole run: config.epochs epochs, or max_steps if fewer."""
+        total = self.config.epochs * (len(self.dataset) // self.config.batch_size)
+        return total if max_steps is None else min(total, max_steps)
+
+    def fit(self, max_steps: int | None = None, progress: bool | None = None) -> int:
+        """Train until config.epochs (or max_steps total steps); returns the steps taken."""
+        total = self.total_steps(max_steps)
+        show = (sys.stderr.isatty() if progress is None else progress) and self.place.is_main
+        metrics = self.out_dir / METRICS_NAME if self.place.is_main else None
+        with tqdm(total=total, initial=self.step, unit="step", disable=not show) as bar:
+            while self.step < total:
+                if self._run_epoch(total, metrics, bar):
+                    self.epoch += 1
+                    self.step_in_epoch = 0
+                    self.scheduler.step()
+        self.save()
+        return self.step
+
+    def _run_epoch(self, total: int, metrics: Path | None, bar: tqdm) -> bool:
+        """Train on the rest of the current epoch; True when the epoch was finished."""
+        self.dataset.set_epoch(self.epoch)
+        # A resumed epoch skips the batches already trained on (decoding them: simple and exact).
+        batches = itertools.islice(iter(self.loader), self.step_in_epoch, None)
+        fetched = time.perf_counter()
+        for batch in batches:
+            start = time.perf_counter()
+            losses = self.train_step(batch)
+            self.step += 1
+            self.step_in_epoch += 1
+            timing = {"data_seconds": start - fetched, "step_seconds": time.perf_counter() - start}
+            if metrics is not None:
+                self._log(metrics, losses, timing)
+            bar.update(1)
+            bar.set_postfix(loss=f"{losses['total']:.3f}")
+            if self.step % self.config.checkpoint_every == 0:
+                self.save()
+            if self.step >= total:
+                return False
+            fetched = time.perf_counter()
+        return True
+
+    def _log(self, path: Path, losses: dict[str, float], timing: dict[str, float]) -> None:
+        lr = self.optimizer.param_groups[0]["lr"]
+        record = {"step": self.step, "epoch": self.epoch, "lr": lr,
+                  **{f"loss_{k}": v for k, v in losses.items()}, **timing}  # fmt: skip
+        with open(path, "a") as handle:
+            handle.write(json.dumps(record) + "\n")
+
+
+def _keep_metrics_until(path: Path, step: int) -> None:
+    """Drop metrics lines of steps after `step` (a resumed run writes them again)."""
+    if not path.is_file():
+        return
+    lines = [line for line in path.read_text().splitlines() if json.loads(line)["step"] <= step]
+    path.write_text("".join(line + "\n" for line in lines))
+
+
+def validation_error(trainer: Trainer) -> float | None:
+    """Disparity end-point error of the network on the held-out frames, px (None if none)."""
+    if not trainer.val_files:
+        return None
+    dataset = ShardDataset(trainer.val_files, trainer.config, train=False)
+    return endpoint_error(trainer.network, dataset, trainer.device, trainer.config.val_frames)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m model.train", description=__doc__)
+    parser.add_argument("--shards", required=True, help="folder with train/ (and val/) shards")
+    parser.add_argument("--out", required=True, help="run folder: checkpoint, metrics, plots")
+    parser.add_argument("--preset", default="tiny", choices=("tiny", "full"))
+    parser.add_argument("--config", help="JSON file of settings applied over the preset")
+    parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    parser.add_argument("--max-steps", type=int, help="stop after this many steps in all")
+    parser.add_argument("overrides", nargs="*", help="settings as key=value, network.x=value")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    config = load_config(args.config, args.preset, list(args.overrides))
+    place = init_distributed()
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    trainer = Trainer(config, Path(args.shards), out_dir, place)
+    if args.resume:
+        trainer.resume()
+    elif place.is_main:
+        (out_dir / METRICS_NAME).unlink(missing_ok=True)
+    before = None
+    if place.is_main:
+        previous = out_dir / SUMMARY_NAME
+        if args.resume and previous.is_file():
+            before = json.loads(previous.read_text()).get("val_epe_px_before")
+        elif not args.resume:
+            before = validation_error(trainer)
+    start = time.perf_counter()
+    steps = trainer.fit(args.max_steps)
+    seconds = time.perf_counter() - start
+    if place.is_main:
+        after = validation_error(trainer)
+        summary = {"preset": config.preset, "steps": steps, "train_seconds": seconds,
+                   "val_epe_px_before": before, "val_epe_px_after": after,
+                   "config": config.to_dict()}  # fmt: skip
+        (out_dir / SUMMARY_NAME).write_text(json.dumps(summary, indent=2) + "\n")
+        plot_loss_curve(out_dir / METRICS_NAME, out_dir / "loss_curve.png")
+        print(f"trained {steps} steps in {seconds:.0f} s; held-out disparity EPE "
+              f"{_px(before)} -> {_px(after)}; wrote {out_dir}")  # fmt: skip
+    if place.world_size > 1:
+        dist.destroy_process_group()
+    return 0
+
+
+def _px(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.2f} px"
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,34 @@
+"""Disparity end-point error of a network on held-out shard frames (full images, no crop)."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import torch
+
+from model.batch import to_device
+from model.data import ShardDataset, collate
+
+
+@torch.no_grad()
+def endpoint_error(
+    network: torch.nn.Module, dataset: ShardDataset, device: torch.device, max_frames: int
+) -> float:
+    """Mean over frames of the mean |predicted - LiDAR| disparity, px, at pixels with LiDAR
+    disparity in (0, max_disparity); the first max_frames frames of the dataset's order."""
+    was_training = network.training
+    network.eval()
+    max_disparity = dataset.config.network.max_disparity
+    errors = []
+    for sample in itertools.islice(iter(dataset), max_frames):
+        batch = to_device(collate([sample]), device)
+        predicted = network(batch)["disparity"].float()
+        target = batch["disparity"]
+        valid = (target > 0) & (target < max_disparity)
+        if valid.any():
+            errors.append(float((predicted - target).abs()[valid].mean()))
+    network.train(was_training)
+    if not errors:
+        raise ValueError("no held-out frame has LiDAR disparity to score")
+    return float(np.mean(errors))
