@@ -16,7 +16,7 @@ RUN_FLAGS := $(if $(DATA),--data $(DATA),--synthetic-frames $(SYNTH_FRAMES)) \
              $(if $(WORKERS),--workers $(WORKERS)) --executor $(EXECUTOR) \
              $(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS))
 
-.PHONY: help setup stages stats inspect train test lint format bench clean
+.PHONY: help setup stages stats inspect train test lint format bench bench-train clean
 
 help:
 	@echo "make stages [DATA=kitti_root] [OUT=out]   build training shards (synthetic set without DATA)"
@@ -25,6 +25,7 @@ help:
 	@echo "make train [SHARDS=...] [PRESET=tiny|full] [ARGS='key=value ...']  train the model"
 	@echo "make test                                 lint, format check and the test suite"
 	@echo "make bench                                speed, scaling and memory; writes bench.json"
+	@echo "make bench-train                          training samples/s of both presets"
 
 setup: .venv/.installed
 
@@ -66,6 +67,9 @@ test: lint
 bench: setup
 	$(PY) scripts/bench.py --json bench.json
 	$(PY) scripts/bench_labels.py
+
+bench-train: setup
+	$(PY) scripts/bench_train.py --json bench_train.json
 
 clean:
 	rm -rf $(OUT) .pytest_cache .ruff_cache

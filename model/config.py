@@ -109,7 +109,7 @@ TINY = TrainConfig(
     crop_height=128,
     crop_width=256,
     batch_size=2,
-    epochs=12,
+    epochs=36,
     lr_stage="pretrain",
     checkpoint_every=100,
 )

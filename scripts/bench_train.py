@@ -1,0 +1,88 @@
+"""`make bench-train`: training samples per second of both presets, and where the time goes.
+
+For each preset, a few warm-up steps, then timed steps on synthetic shards; the time of a step
+is split into waiting for the batch (data loading: PNG decoding, crops, labels in the DataLoader
+workers) and the step itself (forward, losses, backward, optimizer). Runs on CUDA when present.
+Writes bench_train.json and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+from pathlib import Path
+
+import torch
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(PROJECT_ROOT))
+
+from model.config import PRESETS, with_overrides  # noqa: E402
+from model.train import METRICS_NAME, Distributed, Trainer  # noqa: E402
+from pipeline.config import PipelineConfig  # noqa: E402
+from pipeline.engine import RunOptions, run_pipeline  # noqa: E402
+from pipeline.kitti import discover_frames  # noqa: E402
+from scripts.bench import machine  # noqa: E402
+
+WARMUP_STEPS = 2
+TIMED_STEPS = {"tiny": 10, "full": 3}
+
+
+def synthetic_shards(work: Path, frames: int) -> Path:
+    from pipeline.synthetic import generate_synthetic_kitti
+
+    generate_synthetic_kitti(work / "data", num_frames=frames, progress=False)
+    run_pipeline(discover_frames(work / "data"), work / "out", PipelineConfig(), RunOptions())
+    return work / "out" / "shards"
+
+
+def bench_preset(name: str, shards: Path, work: Path, overrides: list[str]) -> dict:
+    config = with_overrides(PRESETS[name], overrides)
+    run = work / f"run_{name}"
+    run.mkdir()
+    trainer = Trainer(config, shards, run, Distributed())
+    trainer.fit(max_steps=WARMUP_STEPS + TIMED_STEPS[name], progress=False)
+    records = [json.loads(x) for x in (run / METRICS_NAME).read_text().splitlines()]
+    timed = records[WARMUP_STEPS:]
+    data = statistics.median(r["data_seconds"] for r in timed)
+    step = statistics.median(r["step_seconds"] for r in timed)
+    return {
+        "device": str(trainer.device),
+        "batch_size": config.batch_size,
+        "crop": [config.crop_height, config.crop_width],
+        "parameters": sum(p.numel() for p in trainer.network.parameters()),
+        "median_data_seconds": data,
+        "median_step_seconds": step,
+        "samples_per_second": config.batch_size / (data + step),
+        "data_fraction": data / (data + step),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--frames", type=int, default=16)
+    parser.add_argument("--presets", nargs="+", default=["tiny", "full"])
+    parser.add_argument("--json", default="bench_train.json")
+    args = parser.parse_args()
+    report = {"machine": machine(), "cuda": torch.cuda.is_available(), "presets": {}}
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        shards = synthetic_shards(work, args.frames)
+        for name in args.presets:
+            report["presets"][name] = bench_preset(name, shards, work, ["checkpoint_every=100000"])
+    Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+    print(f"machine: {report['machine']}; CUDA: {report['cuda']}")
+    print(f"{'preset':<8}{'device':<8}{'batch':>6}{'crop':>10}{'params':>10}"
+          f"{'data s':>8}{'step s':>8}{'samples/s':>11}{'data %':>8}")  # fmt: skip
+    for name, r in report["presets"].items():
+        crop = f"{r['crop'][0]}x{r['crop'][1]}"
+        print(f"{name:<8}{r['device']:<8}{r['batch_size']:>6}{crop:>10}{r['parameters']:>10}"
+              f"{r['median_data_seconds']:>8.3f}{r['median_step_seconds']:>8.2f}"
+              f"{r['samples_per_second']:>11.2f}{r['data_fraction']:>8.0%}")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
