@@ -16,13 +16,15 @@ RUN_FLAGS := $(if $(DATA),--data $(DATA),--synthetic-frames $(SYNTH_FRAMES)) \
              $(if $(WORKERS),--workers $(WORKERS)) --executor $(EXECUTOR) \
              $(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS))
 
-.PHONY: help setup stages stats inspect train test lint format bench bench-train clean
+.PHONY: help setup stages stats inspect train predict eval ablation test lint format bench bench-train clean
 
 help:
 	@echo "make stages [DATA=kitti_root] [OUT=out]   build training shards (synthetic set without DATA)"
 	@echo "make stats [SHARDS=out/shards]           anchor coverage table, stats.json and plots"
 	@echo "make inspect FRAME=000123                pictures of one frame from its shard row"
 	@echo "make train [SHARDS=...] [PRESET=tiny|full] [ARGS='key=value ...']  train the model"
+	@echo "make eval [CKPT=...] [SHARDS=...]        predict the val split, score it, write report.md"
+	@echo "make ablation [ABLATION_BUDGET=epochs=8] the paper's ablation tables, one training a row"
 	@echo "make test                                 lint, format check and the test suite"
 	@echo "make bench                                speed, scaling and memory; writes bench.json"
 	@echo "make bench-train                          training samples/s of both presets"
@@ -48,6 +50,26 @@ train: setup $(if $(filter $(OUT)/shards,$(SHARDS)),$(OUT)/shards/_SUCCESS)
 
 $(OUT)/shards/_SUCCESS:
 	$(MAKE) stages
+
+CKPT     ?= $(TRAIN_OUT)/checkpoint.pt
+SPLIT    ?= val
+PRED_OUT ?= $(OUT)/predict
+EVAL_OUT ?= $(OUT)/eval
+predict: setup
+	$(PY) -m model.predict --ckpt $(CKPT) --shards $(SHARDS) --split $(SPLIT) --out $(PRED_OUT)
+
+# Without CKPT, evaluate the model `make train` trains (training it first if needed).
+eval: setup $(if $(filter $(TRAIN_OUT)/checkpoint.pt,$(CKPT)),$(TRAIN_OUT)/checkpoint.pt)
+	$(PY) -m model.report --ckpt $(CKPT) --shards $(SHARDS) --split $(SPLIT) --out $(EVAL_OUT)
+
+$(TRAIN_OUT)/checkpoint.pt:
+	$(MAKE) train
+
+ABLATION_OUT ?= $(OUT)/ablation
+ABLATION_BUDGET ?=
+ablation: setup $(if $(filter $(OUT)/shards,$(SHARDS)),$(OUT)/shards/_SUCCESS)
+	$(PY) -m model.ablation --shards $(SHARDS) --out $(ABLATION_OUT) --preset $(PRESET) \
+	    $(ABLATION_BUDGET)
 
 FRAME ?= 000000
 inspect: setup

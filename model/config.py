@@ -95,6 +95,17 @@ class TrainConfig:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """The inverse of to_dict (as saved in checkpoints)."""
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        values = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        values["network"] = NetworkConfig(**data["network"])
+        unknown = set(values) - set(fields)
+        if unknown:
+            raise ValueError(f"unknown training settings {sorted(unknown)}")
+        return cls(**values)
+
 
 TINY = TrainConfig(
     preset="tiny",

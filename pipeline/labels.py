@@ -82,8 +82,9 @@ class ObjectLabels:
             level[meets] = index
         return level
 
-    def to_text(self) -> str:
-        """The label_2 file text for these objects (2 decimals, as KITTI writes them)."""
+    def to_text(self, scores: np.ndarray | None = None) -> str:
+        """The label_2 file text for these objects (2 decimals, as KITTI writes them); with
+        scores (N,) a result file, each line ending in its score."""
         lines = []
         for n in range(len(self)):
             numbers = [
@@ -95,6 +96,8 @@ class ObjectLabels:
                 *(f"{x:.2f}" for x in self.location[n]),
                 f"{self.rotation_y[n]:.2f}",
             ]
+            if scores is not None:
+                numbers.append(f"{scores[n]:.4f}")
             lines.append(" ".join([self.type[n], *numbers]))
         return "".join(line + "\n" for line in lines)
 

@@ -9,6 +9,7 @@ import numpy as np
 
 from pipeline.calibration import CALIBRATION_SHAPES, Calibration
 from pipeline.frame import Frame
+from pipeline.labels import ObjectLabels
 
 OBJECT_PREFIX = "objects."
 IN_MEMORY_PREFIX = "_"
@@ -82,3 +83,19 @@ def calibration_from_row(row: Mapping[str, Any]) -> Calibration:
         for key, shape in CALIBRATION_SHAPES.items()
     }
     return Calibration(**matrices)
+
+
+def labels_from_objects(objects: list[dict[str, Any]]) -> ObjectLabels:
+    """A shard row's objects -> ObjectLabels (the inverse of label_objects)."""
+    if not objects:
+        return ObjectLabels.empty()
+    return ObjectLabels(
+        type=tuple(o["type"] for o in objects),
+        truncated=np.array([o["truncated"] for o in objects], dtype=np.float64),
+        occluded=np.array([o["occluded"] for o in objects], dtype=np.int8),
+        alpha=np.array([o["alpha"] for o in objects], dtype=np.float64),
+        bbox=np.array([o["bbox"] for o in objects], dtype=np.float64).reshape(-1, 4),
+        dimensions=np.array([o["dimensions"] for o in objects], dtype=np.float64).reshape(-1, 3),
+        location=np.array([o["location"] for o in objects], dtype=np.float64).reshape(-1, 3),
+        rotation_y=np.array([o["rotation_y"] for o in objects], dtype=np.float64),
+    )

@@ -41,3 +41,16 @@ def synthetic_kitti(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("synthetic_kitti")
     generate_synthetic_kitti(root, num_frames=SYNTHETIC_FRAMES, seed=0, progress=False)
     return root
+
+
+@pytest.fixture(scope="session")
+def synthetic_shards(synthetic_kitti: Path, tmp_path_factory) -> Path:
+    """Shards (OUT/shards) of the synthetic set, two frames a shard, one a row group."""
+    from pipeline.config import PipelineConfig, ShardConfig
+    from pipeline.engine import RunOptions, run_pipeline
+    from pipeline.kitti import discover_frames
+
+    out = tmp_path_factory.mktemp("synthetic_shards")
+    config = PipelineConfig(shards=ShardConfig(frames_per_shard=2, row_group_frames=1))
+    run_pipeline(discover_frames(synthetic_kitti), out, config, RunOptions(workers=1))
+    return out / "shards"

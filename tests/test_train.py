@@ -14,20 +14,14 @@ import torch.multiprocessing as mp
 from model.config import TINY, with_overrides
 from model.data import collate
 from model.train import METRICS_NAME, Distributed, Trainer, init_distributed, main
-from pipeline.config import PipelineConfig, ShardConfig
-from pipeline.engine import RunOptions, run_pipeline
-from pipeline.kitti import discover_frames
 
 #: Small crops and no DataLoader workers keep each step to a fraction of a second on a CPU.
 FAST = ["crop_height=64", "crop_width=128", "num_workers=0", "batch_size=1", "val_frames=1"]
 
 
 @pytest.fixture(scope="module")
-def shards(synthetic_kitti: Path, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("train_shards")
-    config = PipelineConfig(shards=ShardConfig(frames_per_shard=2, row_group_frames=1))
-    run_pipeline(discover_frames(synthetic_kitti), out, config, RunOptions(workers=1))
-    return out / "shards"
+def shards(synthetic_shards: Path) -> Path:
+    return synthetic_shards
 
 
 def _losses(run: Path) -> dict[int, float]:

@@ -1,0 +1,84 @@
+"""`make ablation` / `python -m model.ablation`: the paper's ablation tables, one training a row.
+
+Every row trains the same preset with the same budget (epochs, seed, data) and differs only in
+the switches below; each is then predicted and scored on the validation split like `make eval`.
+Table 1 (detection modules and RoI sampling) is the paper's methods 1-5, table 2 (input volume
+and fusion type) its methods 6-9; method 9 is method 5, trained once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from model.report import evaluate_checkpoint, write_report
+from model.train import main as train_main
+
+#: (method, switches) of the paper's Table "detection modules and RoI sampling".
+DETECTION_ROWS = (
+    ("1: PSMNet (no detection)", ["network.detection=none"]),
+    ("2: + 3D-RPN", ["network.detection=rpn"]),
+    ("3: + header, trilinear", ["network.sampling=trilinear"]),
+    ("4: + deep sample", ["network.sampling=deep"]),
+    ("5: + select (RoISelect)", ["network.sampling=deep+select"]),
+)
+#: (method, switches) of the paper's Table "2D-3D fusion in different volumes".
+FUSION_ROWS = (
+    ("6: cost volume V, no fusion", ["network.detect_on=volume", "network.fusion=none"]),
+    ("7: aggregation A, no fusion", ["network.detect_on=aggregated", "network.fusion=none"]),
+    ("8: V, 2D fusion", ["network.detect_on=volume", "network.fusion=2d"]),
+    ("9: V, fusion-by-occupancy", ["network.detect_on=volume", "network.fusion=occupancy"]),
+)
+#: Methods 3-5 use fusion-by-occupancy, methods 6-9 RoISelect, as the paper's full model does.
+DETECTION_DEFAULTS = ["network.detection=rpn+header", "network.fusion=occupancy"]
+FUSION_DEFAULTS = ["network.detection=rpn+header", "network.sampling=deep+select"]
+
+
+def _slug(name: str) -> str:
+    return name.split(":")[0].strip()
+
+
+def run_ablation(shards: Path, out_dir: Path, preset: str, budget: Sequence[str]) -> Path:
+    """Train, predict and score every row; write out_dir/report.md with both tables."""
+    scores: dict[str, dict] = {}
+    tables = ((DETECTION_ROWS, DETECTION_DEFAULTS), (FUSION_ROWS, FUSION_DEFAULTS))
+    trained: dict[tuple[str, ...], dict] = {}
+    for rows, defaults in tables:
+        for name, switches in rows:
+            settings = tuple(sorted({s.split("=")[0]: s for s in [*defaults, *switches]}.values()))
+            if settings not in trained:
+                run = out_dir / f"method_{_slug(name)}"
+                args = ["--shards", str(shards), "--out", str(run), "--preset", preset]
+                train_main([*args, *budget, *settings])
+                trained[settings] = evaluate_checkpoint(run / "checkpoint.pt", shards, run / "eval")
+            scores[name] = trained[settings]
+    notes = [f"Preset {preset}, the same budget for every row: {' '.join(budget) or 'defaults'}."]
+    detection = {name: scores[name] for name, _ in DETECTION_ROWS}
+    fusion = {name: scores[name] for name, _ in FUSION_ROWS}
+    first = write_report(out_dir / "detection", "Ablation: detection modules and RoI sampling",
+                         detection, notes)  # fmt: skip
+    second = write_report(out_dir / "fusion", "Ablation: input volume and fusion type",
+                          fusion, notes)  # fmt: skip
+    path = out_dir / "report.md"
+    path.write_text(first.read_text() + "\n" + second.read_text())
+    return path
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m model.ablation", description=__doc__)
+    parser.add_argument("--shards", required=True)
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--preset", default="tiny")
+    parser.add_argument("budget", nargs="*", help="settings shared by every row, e.g. epochs=8")
+    args = parser.parse_args(argv)
+    out_dir = Path(args.out)
+    for folder in ("detection", "fusion"):
+        (out_dir / folder).mkdir(parents=True, exist_ok=True)
+    print(run_ablation(Path(args.shards), out_dir, args.preset, list(args.budget)).read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,161 @@
+"""`make predict` / `python -m model.predict`: disparity maps and KITTI result files from a model.
+
+For every frame of the chosen shards, in OUT:
+- disparity/<frame>.png: the estimated disparity, KITTI uint16 PNG (256 d, 0 = none);
+- data/<frame>.txt: KITTI result lines `type truncated occluded alpha x1 y1 x2 y2 h w l x y z
+  rotation_y score` (truncated and occluded -1), from the header's (u, v, d) centre, size and yaw
+  decoded into rect coordinates with the frame's own P2/P3 (location at the bottom-face centre,
+  2D box from the projected corners clipped to the image, alpha = rotation_y - atan2(x, z));
+- gt_label_2/<frame>.txt and gt_disparity/<frame>.png: the shards' labels and LiDAR disparity, so
+  that `python -m model.evaluate` can score the run from these folders alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow.parquet as pq
+import torch
+from tqdm import tqdm
+
+from model.batch import to_device
+from model.checkpoint import load_checkpoint
+from model.config import TrainConfig, with_overrides
+from model.data import check_shards, collate, make_sample, read_row_group
+from model.network import INPUT_MULTIPLE, StereoObjectMatchingNet
+from pipeline.boxes3d import alpha_from_rotation_y, box_corners
+from pipeline.calibration import Calibration
+from pipeline.labels import ObjectLabels
+from pipeline.png import MAX_STORABLE_DISPARITY, encode_disparity_png
+from pipeline.rows import calibration_from_row, labels_from_objects
+from pipeline.shards import atomic_write_bytes
+
+#: Columns read besides what model.data reads: labels and the complete calibration.
+_ROW_COLUMNS = ["frame_id", "objects", "disparity_png", "P0", "P1", "P2", "P3", "R0_rect",
+                "Tr_velo_to_cam", "Tr_imu_to_velo"]  # fmt: skip
+#: Detections below this header score are not written (the KITTI evaluation sweeps scores itself).
+MIN_SCORE = 0.0
+#: KITTI result files give -1 for the truncation and occlusion they do not estimate.
+UNKNOWN = -1
+
+
+@dataclass(frozen=True)
+class Detections:
+    """Header detections of one frame in rect coordinates (N objects)."""
+
+    center_uvd: np.ndarray  # (N, 3) px (u, v, d), full image
+    size: np.ndarray  # (N, 3) m (h, w, l)
+    rotation_y: np.ndarray  # (N,) rad
+    score: np.ndarray  # (N,) in [0, 1]
+
+
+def result_labels(
+    detections: Detections, calib: Calibration, width: int, height: int, object_type: str
+) -> tuple[ObjectLabels, np.ndarray]:
+    """Detections -> KITTI result objects and their scores (M,): location, 2D box clipped to
+    the image and alpha, from P2; detections below MIN_SCORE or behind the camera dropped."""
+    keep = (detections.score >= MIN_SCORE) & (detections.center_uvd[:, 2] > 0)
+    center = calib.uvd_to_rect(detections.center_uvd[keep])
+    size = detections.size[keep]
+    location = center + np.stack([np.zeros(len(size)), size[:, 0] / 2, np.zeros(len(size))], 1)
+    yaw = detections.rotation_y[keep]
+    corners = box_corners(size, location, yaw)
+    in_front = corners[..., 2].min(axis=1) > 0
+    corners, location = corners[in_front], location[in_front]
+    size, yaw = size[in_front], yaw[in_front]
+    uv = calib.project_rect_to_uvd(corners)[..., :2]
+    bbox = np.concatenate([uv.min(axis=1), uv.max(axis=1)], axis=1)
+    bbox = np.clip(bbox, 0, [width - 1, height - 1, width - 1, height - 1])
+    count = len(location)
+    labels = ObjectLabels(
+        type=(object_type,) * count,
+        truncated=np.full(count, UNKNOWN, dtype=np.float64),
+        occluded=np.full(count, UNKNOWN, dtype=np.int8),
+        alpha=alpha_from_rotation_y(yaw, location),
+        bbox=bbox,
+        dimensions=size,
+        location=location,
+        rotation_y=yaw,
+    )
+    scores = detections.score[keep][in_front]
+    return labels, scores
+
+
+def _rows(files: Sequence[Path]) -> Iterator[tuple[Any, dict[str, Any]]]:
+    """(model.data FrameRow, the row's labels and calibration) of every frame, in file order."""
+    for path in files:
+        parquet = pq.ParquetFile(path)
+        for group in range(parquet.num_row_groups):
+            extra = parquet.read_row_group(group, columns=_ROW_COLUMNS).to_pylist()
+            yield from zip(read_row_group(path, group), extra, strict=True)
+
+
+def _padded(size: int) -> int:
+    return -(-size // INPUT_MULTIPLE) * INPUT_MULTIPLE
+
+
+@torch.no_grad()
+def predict(
+    checkpoint: Path, shard_files: Sequence[Path], out_dir: Path, overrides: list[str]
+) -> int:
+    """Write the module docstring's files for every frame; returns the number of frames."""
+    payload = load_checkpoint(checkpoint)
+    config = with_overrides(TrainConfig.from_dict(payload["config"]), overrides)
+    pipeline_config = check_shards(shard_files, config)
+    network = StereoObjectMatchingNet(config.network, pipeline_config)
+    network.load_state_dict(payload["model"])
+    network.eval()
+    object_type = pipeline_config.anchors.templates[0].object_type
+    frames = 0
+    for row, extra in tqdm(list(_rows(shard_files)), unit="frame", disable=not sys.stderr.isatty()):
+        size = (_padded(row.height), _padded(row.width))
+        sample = make_sample(row, pipeline_config, (0, 0), size, str(row.frame_id))
+        outputs = network(to_device(collate([sample]), torch.device("cpu")))
+        disparity = outputs["disparity"][0, : row.height, : row.width].float().numpy()
+        disparity = np.clip(disparity, 0, MAX_STORABLE_DISPARITY)
+        name = row.frame_id
+        atomic_write_bytes(out_dir / "disparity" / f"{name}.png", encode_disparity_png(disparity))
+        calib = calibration_from_row(extra)
+        text = ""
+        if "header_center" in outputs:
+            detections = Detections(
+                outputs["header_center"].float().numpy().astype(np.float64),
+                outputs["header_size"].float().numpy().astype(np.float64),
+                outputs["header_rotation_y"].float().numpy().astype(np.float64),
+                outputs["header_score"].float().numpy().astype(np.float64),
+            )
+            labels, scores = result_labels(detections, calib, row.width, row.height, object_type)
+            text = labels.to_text(scores)
+        atomic_write_bytes(out_dir / "data" / f"{name}.txt", text.encode())
+        gt = labels_from_objects(extra["objects"]).to_text()
+        atomic_write_bytes(out_dir / "gt_label_2" / f"{name}.txt", gt.encode())
+        atomic_write_bytes(out_dir / "gt_disparity" / f"{name}.png", extra["disparity_png"])
+        frames += 1
+    return frames
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m model.predict", description=__doc__)
+    parser.add_argument("--ckpt", required=True, help="checkpoint.pt of a training run")
+    parser.add_argument("--shards", required=True, help="folder of shards, e.g. OUT/shards")
+    parser.add_argument("--split", default="val", help="split folder under --shards")
+    parser.add_argument("--out", required=True)
+    parser.add_argument("overrides", nargs="*", help="settings as key=value")
+    args = parser.parse_args(argv)
+    files = sorted((Path(args.shards) / args.split).glob("*.parquet"))
+    if not files:
+        print(f"error: no shards in {Path(args.shards) / args.split}", file=sys.stderr)
+        return 2
+    frames = predict(Path(args.ckpt), files, Path(args.out), list(args.overrides))
+    print(f"predicted {frames} frames into {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

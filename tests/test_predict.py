@@ -1,0 +1,57 @@
+"""Prediction and the report: KITTI result files decoded with the frame's own geometry."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+from model.config import TINY, with_overrides
+from model.metrics.detections import parse_results
+from model.predict import Detections, result_labels
+from model.report import evaluate_checkpoint, write_report
+from model.train import Distributed, Trainer
+from pipeline.rows import calibration_from_row, labels_from_objects
+from tests.test_train import FAST
+
+
+def test_result_lines_recover_a_labelled_object(synthetic_shards: Path) -> None:
+    row = pq.read_table(next((synthetic_shards / "val").glob("*.parquet"))).to_pylist()[0]
+    calib = calibration_from_row(row)
+    objects = labels_from_objects(row["objects"])
+    cars = [n for n, o in enumerate(row["objects"]) if o["type"] == "Car" and o["in_volume"]]
+    n = cars[0]
+    detections = Detections(
+        center_uvd=np.array([row["objects"][n]["uvd_center"]]),
+        size=objects.dimensions[n : n + 1],
+        rotation_y=objects.rotation_y[n : n + 1],
+        score=np.array([0.9]),
+    )
+    labels, scores = result_labels(detections, calib, row["width"], row["height"], "Car")
+    np.testing.assert_allclose(labels.location[0], objects.location[n], atol=1e-6)
+    np.testing.assert_allclose(labels.alpha[0], objects.alpha[n], atol=0.01)  # labels: 2 decimals
+    assert labels.bbox[0, 0] >= 0 and labels.bbox[0, 2] <= row["width"] - 1
+    again = parse_results(labels.to_text(scores))
+    np.testing.assert_allclose(again.labels.location, np.round(labels.location, 2))
+    np.testing.assert_allclose(again.score, [0.9])
+
+
+def test_eval_writes_kitti_files_and_a_report(synthetic_shards: Path, tmp_path: Path) -> None:
+    torch.set_num_threads(2)
+    run = tmp_path / "run"
+    run.mkdir()
+    Trainer(with_overrides(TINY, FAST), synthetic_shards, run, Distributed()).fit(1, False)
+    scores = evaluate_checkpoint(run / "checkpoint.pt", synthetic_shards, tmp_path / "eval")
+    frames = sorted(p.stem for p in (tmp_path / "eval" / "gt_label_2").glob("*.txt"))
+    assert scores["frames"] == len(frames) > 0
+    for folder, suffix in (("data", ".txt"), ("disparity", ".png"), ("gt_disparity", ".png")):
+        assert sorted(p.stem for p in (tmp_path / "eval" / folder).glob(f"*{suffix}")) == frames
+    assert np.isfinite(scores["depth"]["rmse"]) and scores["disparity"]["epe"] > 0
+    assert set(scores["detection"]) >= {"Car"}
+    report = write_report(tmp_path, "test", {"one step": scores}).read_text()
+    assert "| one step | Car |" in report and "Abs Rel" in report
+    with pytest.raises(FileNotFoundError):
+        evaluate_checkpoint(run / "checkpoint.pt", synthetic_shards, tmp_path / "x", "nosplit")
