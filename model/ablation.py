@@ -32,8 +32,17 @@ FUSION_ROWS = (
     ("9: V, fusion-by-occupancy", ["network.detect_on=volume", "network.fusion=occupancy"]),
 )
 #: Methods 3-5 use fusion-by-occupancy, methods 6-9 RoISelect, as the paper's full model does.
-DETECTION_DEFAULTS = ["network.detection=rpn+header", "network.fusion=occupancy"]
+DETECTION_DEFAULTS = [
+    "network.detection=rpn+header",
+    "network.fusion=occupancy",
+    "network.detect_on=volume",
+]
 FUSION_DEFAULTS = ["network.detection=rpn+header", "network.sampling=deep+select"]
+
+
+def row_settings(defaults: Sequence[str], switches: Sequence[str]) -> tuple[str, ...]:
+    """The complete, sorted key=value settings of a row: its switches over the table defaults."""
+    return tuple(sorted({s.split("=")[0]: s for s in [*defaults, *switches]}.values()))
 
 
 def _slug(name: str) -> str:
@@ -47,7 +56,7 @@ def run_ablation(shards: Path, out_dir: Path, preset: str, budget: Sequence[str]
     trained: dict[tuple[str, ...], dict] = {}
     for rows, defaults in tables:
         for name, switches in rows:
-            settings = tuple(sorted({s.split("=")[0]: s for s in [*defaults, *switches]}.values()))
+            settings = row_settings(defaults, switches)
             if settings not in trained:
                 run = out_dir / f"method_{_slug(name)}"
                 args = ["--shards", str(shards), "--out", str(run), "--preset", preset]

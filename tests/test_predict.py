@@ -55,3 +55,21 @@ def test_eval_writes_kitti_files_and_a_report(synthetic_shards: Path, tmp_path: 
     assert "| one step | Car |" in report and "Abs Rel" in report
     with pytest.raises(FileNotFoundError):
         evaluate_checkpoint(run / "checkpoint.pt", synthetic_shards, tmp_path / "x", "nosplit")
+
+
+def test_ablation_rows_are_distinct_but_method_9_is_method_5() -> None:
+    from model.ablation import (
+        DETECTION_DEFAULTS,
+        DETECTION_ROWS,
+        FUSION_DEFAULTS,
+        FUSION_ROWS,
+        row_settings,
+    )
+
+    rows = {name: row_settings(DETECTION_DEFAULTS, s) for name, s in DETECTION_ROWS}
+    rows |= {name: row_settings(FUSION_DEFAULTS, s) for name, s in FUSION_ROWS}
+    names = {n.split(":")[0]: n for n in rows}
+    assert rows[names["5"]] == rows[names["9"]]
+    assert len(set(rows.values())) == len(rows) - 1
+    for settings in rows.values():
+        with_overrides(TINY, list(settings))  # every row is a valid configuration
