@@ -204,7 +204,16 @@ class Calibration:
         translate along z (P[2,3] of a few mm), which moves true depth by up to about 0.5 % near
         the image edges; uvd_to_rect is the exact inverse where that matters (labels, anchors).
         """
-        return self.fu * self.baseline / np.asarray(disparity, dtype=np.float64)
+        return depth_from_disparity(disparity, self.fu, self.baseline, no_disparity=np.inf)
+
+
+def depth_from_disparity(
+    disparity: np.ndarray, fu: float, baseline: float, no_disparity: float = 0.0
+) -> np.ndarray:
+    """disparity (...) px; fu px; baseline m -> (...) float64 depth fu * baseline / d, m, and
+    `no_disparity` where d <= 0 (0: "no measurement" in ground truth; inf: "infinitely far")."""
+    d = np.asarray(disparity, dtype=np.float64)
+    return np.divide(fu * baseline, d, out=np.full_like(d, no_disparity), where=d > 0)
 
 
 def _project(P: np.ndarray, rect: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

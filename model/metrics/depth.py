@@ -16,6 +16,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from pipeline.calibration import depth_from_disparity
+
 #: Ground-truth depths evaluated, m (exclusive bounds); predictions are clamped to them.
 MIN_DEPTH_M = 1e-3
 MAX_DEPTH_M = 80.0
@@ -67,13 +69,6 @@ def depth_metrics(
     }
 
 
-def depth_from_disparity(disparity: np.ndarray, fu: float, baseline: float) -> np.ndarray:
-    """disparity (H, W) px, 0 = none; fu px; baseline m -> (H, W) float64 depth m, 0 where d <= 0
-    (a ground truth with no measurement)."""
-    d = np.asarray(disparity, dtype=np.float64)
-    return np.divide(fu * baseline, d, out=np.zeros_like(d), where=d > 0)
-
-
 def depth_metrics_from_disparity(
     gt_disp: np.ndarray,
     pred_disp: np.ndarray,
@@ -85,9 +80,9 @@ def depth_metrics_from_disparity(
     A predicted disparity <= 0 is infinitely far: its depth is clamped to MAX_DEPTH_M."""
     if not (fu > 0 and baseline > 0):
         raise ValueError(f"fu ({fu}) and baseline ({baseline}) must be positive")
-    pred = np.asarray(pred_disp, dtype=np.float64)
-    pred_depth = np.divide(fu * baseline, pred, out=np.full_like(pred, np.inf), where=pred > 0)
-    return depth_metrics(depth_from_disparity(gt_disp, fu, baseline), pred_depth, garg_crop)
+    gt_depth = depth_from_disparity(gt_disp, fu, baseline)  # 0: no ground truth
+    pred_depth = depth_from_disparity(pred_disp, fu, baseline, no_disparity=np.inf)
+    return depth_metrics(gt_depth, pred_depth, garg_crop)
 
 
 def mean_metrics(per_image: Sequence[dict[str, float]]) -> dict[str, float]:
