@@ -37,8 +37,8 @@ from pipeline.rows import calibration_from_row, labels_from_objects
 from pipeline.shards import atomic_write_bytes
 
 #: Columns read besides what model.data reads: labels and the complete calibration.
-_ROW_COLUMNS = ["frame_id", "objects", "disparity_png", "P0", "P1", "P2", "P3", "R0_rect",
-                "Tr_velo_to_cam", "Tr_imu_to_velo"]  # fmt: skip
+_ROW_COLUMNS = ["frame_id", "objects", "P0", "P1", "P2", "P3", "R0_rect", "Tr_velo_to_cam",
+                "Tr_imu_to_velo"]  # fmt: skip
 #: Detections below this header score are not written (the KITTI evaluation sweeps scores itself).
 MIN_SCORE = 0.0
 #: KITTI result files give -1 for the truncation and occlusion they do not estimate.
@@ -135,7 +135,7 @@ def predict(
         atomic_write_bytes(out_dir / "data" / f"{name}.txt", text.encode())
         gt = labels_from_objects(extra["objects"]).to_text()
         atomic_write_bytes(out_dir / "gt_label_2" / f"{name}.txt", gt.encode())
-        atomic_write_bytes(out_dir / "gt_disparity" / f"{name}.png", extra["disparity_png"])
+        atomic_write_bytes(out_dir / "gt_disparity" / f"{name}.png", row.disparity_png)
         frames += 1
     return frames
 

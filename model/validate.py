@@ -9,6 +9,7 @@ import torch
 
 from model.batch import to_device
 from model.data import ShardDataset, collate
+from model.metrics.disparity import disparity_metrics
 
 
 @torch.no_grad()
@@ -23,11 +24,11 @@ def endpoint_error(
     errors = []
     for sample in itertools.islice(iter(dataset), max_frames):
         batch = to_device(collate([sample]), device)
-        predicted = network(batch)["disparity"].float()
-        target = batch["disparity"]
-        valid = (target > 0) & (target < max_disparity)
-        if valid.any():
-            errors.append(float((predicted - target).abs()[valid].mean()))
+        predicted = network(batch)["disparity"].float()[0].cpu().numpy()
+        target = batch["disparity"][0].cpu().numpy()
+        target = np.where(target < max_disparity, target, 0)  # beyond the network's range: unscored
+        if (target > 0).any():
+            errors.append(disparity_metrics(target, predicted)["epe"])
     network.train(was_training)
     if not errors:
         raise ValueError("no held-out frame has LiDAR disparity to score")
