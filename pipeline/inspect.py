@@ -20,6 +20,7 @@ from pipeline.boxes3d import box_corners
 from pipeline.labels import DONT_CARE
 from pipeline.png import decode_disparity_png, decode_png
 from pipeline.rows import calibration_from_row
+from stages.occupancy import unpack_occupancy
 
 #: Box edges as pairs of corner indices (pipeline.boxes3d's corner order).
 BOX_EDGES = ((0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4),
@@ -127,8 +128,7 @@ def occupancy_picture(row: dict[str, Any], resolution: int, index: int, path: Pa
     import matplotlib.pyplot as plt
 
     obj = row["objects"][index]
-    bits = np.unpackbits(np.frombuffer(obj["occupancy"], np.uint8))[: resolution**3]
-    cells = bits.reshape(resolution, resolution, resolution).astype(bool)
+    cells = unpack_occupancy(obj["occupancy"], resolution)
     roi = np.asarray(obj["disparity_roi"], dtype=np.float32).reshape(resolution, resolution)
     columns = int(np.ceil(np.sqrt(resolution + 1)))
     rows = int(np.ceil((resolution + 1) / columns))

@@ -19,6 +19,7 @@ import pyarrow.dataset as ds
 
 from pipeline.labels import DONT_CARE
 from pipeline.shards import read_shard_metadata
+from stages.occupancy import unpack_occupancy
 
 DEPTH_BINS_M = (0.0, 10.0, 20.0, 30.0, 40.0, 50.0, float("inf"))
 RECALL_IOUS = (0.3, 0.5, 0.7)
@@ -67,6 +68,7 @@ def _collect(shards: Path) -> tuple[_Collected, dict[str, Any]]:
     if not files:
         raise ValueError(f"no shard files under {shards}")
     metadata = read_shard_metadata(files[0])
+    resolution = metadata["config"]["occupancy"]["resolution"]
     dataset = ds.dataset(files, format="parquet")
     collected = _Collected()
     for batch in dataset.to_batches(columns=list(STATS_COLUMNS), batch_size=64):
@@ -83,15 +85,14 @@ def _collect(shards: Path) -> tuple[_Collected, dict[str, Any]]:
             for n, obj in enumerate(row["objects"]):
                 if obj["type"] == DONT_CARE:
                     continue
-                collected.objects.append(_record(obj, int(per_object[n])))
+                collected.objects.append(_record(obj, int(per_object[n]), resolution))
     return collected, metadata
 
 
-def _record(obj: dict[str, Any], positives: int) -> _ObjectRecord:
+def _record(obj: dict[str, Any], positives: int, resolution: int) -> _ObjectRecord:
     fill = None
     if obj["occupancy"] is not None:
-        bits = np.unpackbits(np.frombuffer(obj["occupancy"], np.uint8))
-        fill = float(bits.mean())
+        fill = float(unpack_occupancy(obj["occupancy"], resolution).mean())
     return _ObjectRecord(
         type=obj["type"],
         difficulty=int(obj["difficulty"]),
