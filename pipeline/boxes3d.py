@@ -68,6 +68,17 @@ def box_corners(dimensions: np.ndarray, location: np.ndarray, rotation_y: np.nda
     return np.einsum("nij,nkj->nki", _yaw_rotations(rotation_y), local) + location[:, None, :]
 
 
+def to_box_frame(points: np.ndarray, origin: np.ndarray, rotation_y: float) -> np.ndarray:
+    """points (M, 3) rect m -> (M, 3) float64 m in a box's own frame, R(rotation_y)^T (p - origin):
+    x along the length, y down, z along the width (the inverse of box_corners' rotation)."""
+    c, s = np.cos(rotation_y), np.sin(rotation_y)
+    offset = np.asarray(points, dtype=np.float64) - origin
+    return np.stack(
+        [c * offset[:, 0] - s * offset[:, 2], offset[:, 1], s * offset[:, 0] + c * offset[:, 2]],
+        axis=1,
+    )
+
+
 def points_in_boxes(
     points: np.ndarray, dimensions: np.ndarray, location: np.ndarray, rotation_y: np.ndarray
 ) -> np.ndarray:
@@ -91,18 +102,12 @@ def points_in_boxes(
             (np.abs(coarse_x - np.float32(origin[0])) <= radius)
             & (np.abs(coarse_z - np.float32(origin[2])) <= radius)
         )
-        offset_x = points[near, 0] - origin[0]
-        offset_z = points[near, 2] - origin[2]
-        c, s = np.cos(yaw), np.sin(yaw)
-        # local = R^T (p - origin) for the rotation about y of box_corners.
-        local_x = c * offset_x - s * offset_z
-        local_z = s * offset_x + c * offset_z
-        local_y = points[near, 1] - origin[1]
+        local = to_box_frame(points[near], origin, yaw)
         hit = (
-            (np.abs(local_x) <= length / 2)
-            & (local_y <= 0)
-            & (local_y >= -h)
-            & (np.abs(local_z) <= w / 2)
+            (np.abs(local[:, 0]) <= length / 2)
+            & (local[:, 1] <= 0)
+            & (local[:, 1] >= -h)
+            & (np.abs(local[:, 2]) <= w / 2)
         )
         inside[n, near[hit]] = True
     return inside

@@ -170,8 +170,8 @@ class Calibration:
     def project_rect_to_uvd(self, rect: np.ndarray) -> np.ndarray:
         """rect (..., 3) m -> (..., 3) float64 (u px, v px, d px) in image 2; points need z > 0."""
         rect = np.asarray(rect, dtype=np.float64)
-        u_left, v_left, _ = _project(self.P2, rect)
-        u_right, _, _ = _project(self.P3, rect)
+        u_left, v_left, _ = project(self.P2, rect)
+        u_right, _, _ = project(self.P3, rect)
         return np.stack([u_left, v_left, u_left - u_right], axis=-1)
 
     def uvd_to_rect(self, uvd: np.ndarray) -> np.ndarray:
@@ -216,7 +216,7 @@ def depth_from_disparity(
     return np.divide(fu * baseline, d, out=np.full_like(d, no_disparity), where=d > 0)
 
 
-def _project(P: np.ndarray, rect: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def project(P: np.ndarray, rect: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """P (3, 4), rect (..., 3) m -> u (...), v (...) px and the homogeneous w (...)."""
     image = rect @ P[:, :3].T + P[:, 3]
     w = image[..., 2]

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.calibration import Calibration
+from pipeline.calibration import Calibration, project
 from pipeline.synthetic.appearance import shade_hits
 from pipeline.synthetic.raycast import SKY_ID, first_hits
 from pipeline.synthetic.scene import Scene
@@ -80,8 +80,7 @@ def pixel_windows(scene: Scene, P: np.ndarray, width: int, height: int) -> list[
             if corners is None:
                 windows.append(empty)
                 continue
-        image = corners @ P[:, :3].T + P[:, 3]
-        u, v = image[:, 0] / image[:, 2], image[:, 1] / image[:, 2]
+        u, v, _ = project(P, corners)
         u0 = max(0, math.floor(u.min()) - WINDOW_MARGIN_PX)
         u1 = min(width, math.ceil(u.max()) + WINDOW_MARGIN_PX + 1)
         v0 = max(0, math.floor(v.min()) - WINDOW_MARGIN_PX)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.boxes3d import box_corners, wrap_angle
+from pipeline.boxes3d import box_corners, to_box_frame, wrap_angle
 from pipeline.calibration import Calibration
 
 #: Rect y of the ground plane, m: the KITTI camera height (y points down).
@@ -137,16 +137,7 @@ class Boxes:
 
     def to_box_frame(self, index: int, points: np.ndarray) -> np.ndarray:
         """points (M, 3) rect m -> (M, 3) float64 m in box index's frame, R(yaw)^T (p - centre)."""
-        c, s = math.cos(self.yaw[index]), math.sin(self.yaw[index])
-        offset = points - self.centers[index]
-        return np.stack(
-            [
-                c * offset[:, 0] - s * offset[:, 2],
-                offset[:, 1],
-                s * offset[:, 0] + c * offset[:, 2],
-            ],
-            axis=1,
-        )
+        return to_box_frame(points, self.centers[index], self.yaw[index])
 
     def normals_to_rect(self, index: int, normals: np.ndarray) -> np.ndarray:
         """normals (M, 3) box frame -> (M, 3) float64 rect, R(yaw) n."""
