@@ -45,6 +45,8 @@ class NetworkConfig:
     sampling: str = "deep+select"  # one of SAMPLING_MODES (RoISelect)
     fusion: str = "occupancy"  # one of FUSION_MODES
     detect_on: str = "volume"  # one of DETECTION_INPUTS: V, or the aggregated volume
+    # The detector also reads each voxel's rect height and depth (model.voxel_geometry).
+    voxel_geometry: bool = False
     roi_size: int = 16  # R: RoIs are sampled onto R x R x R grids
     rpn_channels: int = 0  # hidden width of the 3D-RPN head (0: volume_channels)
     rpn_layers: int = 1  # 3D convolutions of the head, dilations 1, 2, 4, ...
@@ -107,6 +109,9 @@ class TrainConfig:
     num_workers: int = 2  # DataLoader workers per rank
     val_frames: int = 8  # held-out frames scored for disparity EPE after training
     disparity_target: str = "auto"  # one of DISPARITY_TARGETS: which shard column L_disp fits
+    # Train the detector heads only (StereoObjectMatchingNet.freeze_stereo): the stereo network
+    # of --init runs without gradients, a step costs a fraction of a joint one.
+    freeze_stereo: bool = False
 
     def __post_init__(self) -> None:
         if self.lr_stage not in LEARNING_RATE_STAGES:
@@ -115,6 +120,8 @@ class TrainConfig:
             raise ValueError(f"rpn_loss must be one of {RPN_LOSSES}")
         if self.disparity_target not in DISPARITY_TARGETS:
             raise ValueError(f"disparity_target must be one of {DISPARITY_TARGETS}")
+        if self.freeze_stereo and self.network.detection == "none":
+            raise ValueError("freeze_stereo trains the detector heads: network.detection is none")
         for name in ("crop_height", "crop_width"):
             if getattr(self, name) % 16:
                 raise ValueError(f"{name} must be a multiple of 16")
@@ -148,16 +155,23 @@ TINY = TrainConfig(
         roi_size=8,
         pre_nms_proposals=2000,
         proposals=64,
+        # Measured on the CPU recipe (README, "Results on the synthetic set"): on the fixed
+        # 8-channel volume the 3D-RPN learns where cars are only with a car-sized view (three
+        # layers, dilations 1, 2, 4: 15 voxels) and each voxel's height and depth.
+        rpn_channels=16,
+        rpn_layers=3,
+        voxel_geometry=True,
     ),
     crop_height=128,
     crop_width=256,
     batch_size=2,
     epochs=36,
     lr_stage="pretrain",
-    # Measured on the CPU recipe (README): heads from scratch learn several times faster at
-    # 5x the rate, with focal weights balanced. Object-centred crops (object_crop_fraction 0.8)
-    # made the 3D-RPN's loss rise over the joint stage and its recall collapse: left at 0.
-    head_lr_scale=5.0,
+    # Measured on the CPU recipe (README): heads from scratch learn faster at twice the rate
+    # (at 5x the 3D-RPN's loss jumped and it never learned), with focal weights balanced.
+    # Object-centred crops (object_crop_fraction 0.8) made the 3D-RPN's loss rise and its recall
+    # collapse: left at 0.
+    head_lr_scale=2.0,
     focal_alpha=0.5,
     checkpoint_every=100,
 )

@@ -132,8 +132,9 @@ def diagnose(
         yaw = batch["objects_yaw"][0][batch["objects_valid"][0]].double().numpy()
         truth = _rect_boxes(centre, size, yaw, calib)
         guides = {"estimated": None, "lidar": densified(batch["disparity"])}
+        stereo = network.stereo(batch)  # one stereo pass feeds the four detector passes
         for guide, disparity in guides.items():
-            outputs = network(batch, roi_disparity=disparity)
+            outputs = network.detect(batch, stereo, roi_disparity=disparity)
             if guide == "estimated":
                 proposals = outputs["proposals"][0]
                 iou = pairwise_iou(proposals, targets).numpy() if len(targets) else None
@@ -153,7 +154,7 @@ def diagnose(
             labels, scores = select_detections(labels, scores, config.network)
             tally.detections[guide][row.frame_id] = ScoredLabels(labels, scores)
             if len(targets):
-                oracle = network(batch, rois=[targets], roi_disparity=disparity)
+                oracle = network.detect(batch, stereo, rois=[targets], roi_disparity=disparity)
                 boxes = _rect_boxes(*(oracle[k].double().numpy() for k in ("header_center",
                                     "header_size", "header_rotation_y")), calib)  # fmt: skip
                 tally.oracle_iou[guide] += np.diag(iou_3d(boxes, truth)).tolist()

@@ -5,8 +5,9 @@
   with LiDAR disparity, 0 < d < max_disparity px.
 - L_rpn = L_class + L_anc. L_class, TrainConfig.rpn_loss "focal" (default): RetinaNet's focal
   loss (focal_alpha, focal_gamma) over every anchor that is not ignored, summed and divided by
-  the batch's positives (at least 1): a dense loss sees every hard negative, where a sample of a
-  few hundred out of millions of anchors misses nearly all of them. "sampled": binary
+  the batch's positives (at least FOCAL_MIN_POSITIVES_PER_IMAGE an image): a dense loss sees
+  every hard negative, where a sample of a few hundred out of millions of anchors misses nearly
+  all of them. "sampled": binary
   cross-entropy on rpn_anchors_per_image anchors sampled per image (at most
   rpn_positive_fraction positive), averaged per image and over the images. L_anc: smooth-L1
   (beta 1/9, Faster R-CNN's sigma 3) on the deltas of every positive (anchor_pos_index /
@@ -35,6 +36,11 @@ from pipeline.geometry.uvd import BOX_COLUMNS
 #: Smooth-L1 transition points: PSMNet's disparity (px) and Faster R-CNN's RPN deltas.
 DISPARITY_BETA = 1.0
 RPN_DELTA_BETA = 1.0 / 9
+#: The focal loss is divided by the batch's positive anchors, but by at least this many per
+#: image: a crop without a car (hundreds of thousands of negatives, no positive) would otherwise
+#: be divided by 1, a step hundreds of times larger than usual, and it threw the 3D-RPN off
+#: (detectron2 keeps a running mean of the count for the same reason). About a car's positives.
+FOCAL_MIN_POSITIVES_PER_IMAGE = 50.0
 #: Smooth-L1 transition point of the header's object code (as the RPN's deltas).
 HEADER_CODE_BETA = 1.0 / 9
 
@@ -93,10 +99,14 @@ def _sampled_class_loss(
 
 
 def focal_loss(
-    logits: torch.Tensor, labels: torch.Tensor, alpha: float, gamma: float
+    logits: torch.Tensor,
+    labels: torch.Tensor,
+    alpha: float,
+    gamma: float,
+    min_normalizer: float = 1.0,
 ) -> torch.Tensor:
     """logits (...) and labels (...) int (POSITIVE, NEGATIVE, IGNORED) -> the focal loss summed
-    over the anchors not ignored, over the number of positives (at least 1)."""
+    over the anchors not ignored, over the number of positives (at least min_normalizer)."""
     kept = labels != IGNORED
     logits, target = logits[kept], (labels[kept] == POSITIVE).to(logits.dtype)
     probability = logits.sigmoid()
@@ -104,7 +114,7 @@ def focal_loss(
     p_true = probability * target + (1 - probability) * (1 - target)
     weight = alpha * target + (1 - alpha) * (1 - target)
     loss = (weight * (1 - p_true) ** gamma * cross_entropy).sum()
-    return loss / target.sum().clamp(min=1)
+    return loss / target.sum().clamp(min=min_normalizer)
 
 
 def rpn_losses(
@@ -118,7 +128,9 @@ def rpn_losses(
     flat_logits = logits.reshape(len(logits), -1)
     flat_labels = labels.reshape(len(labels), -1)
     if config.rpn_loss == "focal":
-        class_loss = focal_loss(flat_logits, flat_labels, config.focal_alpha, config.focal_gamma)
+        normalizer = FOCAL_MIN_POSITIVES_PER_IMAGE * len(flat_logits)
+        class_loss = focal_loss(flat_logits, flat_labels, config.focal_alpha, config.focal_gamma,
+                                normalizer)  # fmt: skip
     else:
         class_loss = _sampled_class_loss(flat_logits, flat_labels, config)
 

@@ -24,6 +24,7 @@ volume twice more, so Hs, Ws (and D) must be multiples of 4.
 
 from __future__ import annotations
 
+from contextlib import nullcontext
 from typing import Any
 
 import torch
@@ -35,6 +36,7 @@ from model.header import HeaderNetwork
 from model.roi import roi_select
 from model.roi_sampling import sample_rois
 from model.rpn import RPNHead, crop_anchor_grids, propose
+from model.voxel_geometry import GEOMETRY_CHANNELS, voxel_geometry
 from pipeline.config import PipelineConfig
 
 #: Spatial stride of the feature extractor (two stride-2 stages) and so of the volume.
@@ -49,6 +51,8 @@ FIRST_WIDTH, LAYER2_WIDTH, DEEP_WIDTH, BRANCH_WIDTH, LAST_WIDTH = 1, 2, 4, 1, 4
 #: PSMNet's residual blocks per layer (layer1..layer4) and layer4's dilation.
 LAYER_BLOCKS = (3, 16, 3, 3)
 LAYER4_DILATION = 2
+#: The stereo network's modules (PSMNet's part), which freeze_stereo holds fixed.
+STEREO_MODULES = ("features", "regularization", "regression")
 #: PSMNet's spatial pyramid pooling windows at quarter resolution, px of the feature map. On small
 #: inputs a window is clipped to the map's height and to 1 / SPP_MIN_COLUMNS of its width, so that
 #: a pooled map keeps SPP_MIN_COLUMNS cells and batch norm has more than one value per channel
@@ -277,6 +281,7 @@ class StereoObjectMatchingNet(nn.Module):
             config.num_disparities, config.max_disparity, config.stride
         )
         detect_channels = config.volume_channels if config.detect_on == "volume" else 1
+        detect_channels += GEOMETRY_CHANNELS if config.voxel_geometry else 0
         self.rpn = (
             RPNHead(
                 detect_channels,
@@ -292,7 +297,25 @@ class StereoObjectMatchingNet(nn.Module):
             if config.detection == "rpn+header"
             else None
         )
+        self.stereo_frozen = False
         self._init_weights()
+
+    def freeze_stereo(self) -> None:
+        """Hold the stereo network fixed (TrainConfig.freeze_stereo): no gradients, and batch
+        norm in eval mode whatever train() says, so that the detector heads learn on the very
+        features (running statistics, not batch ones) they will see at test time."""
+        self.stereo_frozen = True
+        for name in STEREO_MODULES:
+            getattr(self, name).requires_grad_(False)
+        self.train(self.training)
+
+    def train(self, mode: bool = True) -> StereoObjectMatchingNet:
+        """nn.Module.train, keeping a frozen stereo network in eval mode."""
+        super().train(mode)
+        if self.stereo_frozen:
+            for name in STEREO_MODULES:
+                getattr(self, name).eval()
+        return self
 
     def _init_weights(self) -> None:
         """PSMNet's initialisation: He-normal (fan out) convolutions, unit batch norms."""
@@ -319,6 +342,7 @@ class StereoObjectMatchingNet(nn.Module):
 
         - disparity (B, H, W) float32 px: the last hourglass's estimate;
         - disparities (training only): list of (B, H, W) float32 px, one per hourglass;
+        - with detection: detection_source, what the detector read (stereo());
         - with detection: rpn_logits (B, T, D, Hs, Ws) float32 and rpn_deltas
           (B, T, D, Hs, Ws, 6) float32 (uvd.encode deltas; flat anchor index
           ((t*D + k)*Hs + j)*Ws + i = reshape(B, -1) / reshape(B, -1, 6)), proposals and
@@ -328,6 +352,13 @@ class StereoObjectMatchingNet(nn.Module):
           RoIs model.roi_sampling samples, with roi_assigned, B (N_b,) int64 rows of the valid
           objects or -1) and the HeaderNetwork outputs over their concatenation.
         """
+        outputs = self.stereo(batch)
+        return self.detect(batch, outputs, rois, roi_disparity) if self.rpn is not None else outputs
+
+    def stereo(self, batch: dict[str, Any]) -> dict[str, Any]:
+        """The stereo network alone (forward's first part): the disparity outputs of forward,
+        and, where detection is on, "detection_source": what the detector reads, V
+        (B, volume_channels, D, Hs, Ws) or the last aggregated cost (B, 1, D, Hs, Ws)."""
         left, right = batch["left"], batch["right"]
         if left.ndim != 4 or left.shape[1] != 3 or left.shape != right.shape:
             raise ValueError(
@@ -337,18 +368,39 @@ class StereoObjectMatchingNet(nn.Module):
         height, width = left.shape[-2:]
         if height % INPUT_MULTIPLE or width % INPUT_MULTIPLE:
             raise ValueError(f"H and W must be multiples of {INPUT_MULTIPLE}, got {height, width}")
-        volume_init = concatenation_volume(
-            self.features(left), self.features(right), self.config.num_disparities
-        )
-        volume, costs = self.regularization(volume_init)
-        kept = costs if self.training else costs[-1:]
-        disparities = [self.regression(cost, height, width) for cost in kept]
+        with torch.no_grad() if self.stereo_frozen else nullcontext():
+            volume_init = concatenation_volume(
+                self.features(left), self.features(right), self.config.num_disparities
+            )
+            volume, costs = self.regularization(volume_init)
+            kept = costs if self.training and not self.stereo_frozen else costs[-1:]
+            disparities = [self.regression(cost, height, width) for cost in kept]
         outputs: dict[str, Any] = {"disparity": disparities[-1]}
         if self.training:
             outputs["disparities"] = disparities
+        if self.rpn is not None:
+            outputs["detection_source"] = volume if self.config.detect_on == "volume" else costs[-1]
+        return outputs
+
+    def detect(
+        self,
+        batch: dict[str, Any],
+        stereo: dict[str, Any],
+        rois: list[torch.Tensor] | None = None,
+        roi_disparity: torch.Tensor | None = None,
+    ) -> dict[str, Any]:
+        """The detector on the outputs of stereo() (forward's second part, the same arguments):
+        stereo's outputs with the detection outputs added (a new dict; stereo's is not changed),
+        so that one stereo pass can feed several detector passes (model.diagnose's oracles)."""
         if self.rpn is None:
-            return outputs
-        source = volume if self.config.detect_on == "volume" else costs[-1]
+            raise ValueError("network.detection is none: there is no detector to run")
+        outputs = dict(stereo)
+        source = outputs["detection_source"]
+        height, width = batch["left"].shape[-2:]
+        if self.config.voxel_geometry:
+            geometry = voxel_geometry(batch["P2"], batch["P3"], tuple(source.shape[2:]),
+                                      self.pipeline_config.grid)  # fmt: skip
+            source = torch.cat([source, geometry.to(source)], dim=1)
         logits, deltas = self.rpn(source)
         grids = crop_anchor_grids(batch["P2"], batch["P3"], height, width, self.pipeline_config)
         proposals, scores = propose(logits, deltas, grids, self.config)

@@ -60,7 +60,7 @@ class Stage:
 #: The paper's three stages: (name, shard set, lr_stage, disparity only, epochs of the full
 #: preset). lr_stage gives the paper's rates (model.config.LEARNING_RATE_STAGES: 0.001, 0.0005,
 #: 0.0001); the last stage trains the preset's (or --config's, or the overrides') detector,
-#: rpn+header by default, as the "cpu" schedule's joint stage does.
+#: rpn+header by default, as the "cpu" schedule's detector stage does.
 PAPER_STAGES = (
     ("sceneflow", "sceneflow", "pretrain", True, 15),
     ("raw", "raw", "kitti", True, 30),
@@ -80,11 +80,14 @@ def _paper_schedule() -> tuple[Stage, ...]:
     )  # fmt: skip
 
 
-#: The schedules; "cpu" is the recipe `make train` runs on the synthetic set (README).
+#: The schedules; "cpu" is the recipe `make train` runs on the synthetic set (README): the
+#: disparity network, then the detector heads on it held fixed (freeze_stereo: a step costs what
+#: the heads cost, and they learn on the features they will be tested on). "joint-only" trains
+#: everything at once, the paper's last stage alone.
 SCHEDULES: dict[str, tuple[Stage, ...]] = {
     "cpu": (
-        Stage("disparity", ("network.detection=none", "epochs=6", "lr_stage=pretrain")),
-        Stage("joint", ("epochs=10", "lr_stage=pretrain")),
+        Stage("disparity", ("network.detection=none", "epochs=5", "lr_stage=pretrain")),
+        Stage("detector", ("freeze_stereo=true", "epochs=6", "lr_stage=pretrain")),
     ),
     "joint-only": (Stage("joint", ()),),
     "paper": _paper_schedule(),

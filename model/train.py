@@ -87,11 +87,13 @@ HEAD_MODULES = ("rpn", "header")
 
 
 def parameter_groups(network: torch.nn.Module, config: TrainConfig) -> list[dict[str, Any]]:
-    """Adam's parameter groups: the stereo network at config.lr, the detector heads (trained
-    from scratch on top of it) at head_lr_scale times that."""
-    heads = [p for name, p in network.named_parameters() if name.split(".")[0] in HEAD_MODULES]
-    body = [p for name, p in network.named_parameters() if name.split(".")[0] not in HEAD_MODULES]
-    groups = [{"params": body, "lr": config.lr}]
+    """Adam's parameter groups of the parameters that train (freeze_stereo leaves the stereo
+    network out): the stereo network at config.lr, the detector heads (trained from scratch on
+    top of it) at head_lr_scale times that."""
+    trained = [(name, p) for name, p in network.named_parameters() if p.requires_grad]
+    heads = [p for name, p in trained if name.split(".")[0] in HEAD_MODULES]
+    body = [p for name, p in trained if name.split(".")[0] not in HEAD_MODULES]
+    groups = [{"params": body, "lr": config.lr}] if body else []
     if heads:
         groups.append({"params": heads, "lr": config.lr * config.head_lr_scale})
     return groups
@@ -124,6 +126,8 @@ class Trainer:
         torch.manual_seed(config.seed)
         network = StereoObjectMatchingNet(config.network, self.dataset.pipeline_config)
         self.network = network.to(self.device)
+        if config.freeze_stereo:
+            self.network.freeze_stereo()
         self.model: torch.nn.Module = self.network
         if place.world_size > 1:
             self.model = torch.nn.parallel.DistributedDataParallel(

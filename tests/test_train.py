@@ -97,3 +97,27 @@ def test_a_short_run_writes_its_outputs(shards: Path, tmp_path: Path) -> None:
     assert payload["step"] == 3 and set(payload) >= {"model", "optimizer", "scheduler", "rng"}
     assert main([*args[: -len(FAST)], "--resume", "--max-steps", "4", *FAST]) == 0
     assert sorted(_losses(run)) == [1, 2, 3, 4]
+
+
+def test_frozen_stereo_network_stays_fixed_while_the_heads_train(
+    shards: Path, tmp_path: Path
+) -> None:
+    torch.set_num_threads(1)
+    config = with_overrides(TINY, [*FAST, "freeze_stereo=true"])
+    trainer = Trainer(config, shards, tmp_path, Distributed())
+    network = trainer.network
+    before = {name: t.detach().clone() for name, t in network.state_dict().items()}
+    trainer.dataset.set_epoch(0)
+    losses = trainer.train_step(collate([next(iter(trainer.dataset))]))
+    assert losses["rpn_class"] > 0
+    after = network.state_dict()
+    stereo = [n for n in before if n.split(".")[0] in ("features", "regularization")]
+    heads = [n for n in before if n.split(".")[0] in ("rpn", "header")]
+    # Weights and batch-norm running statistics alike: the stereo part ran in eval mode.
+    assert stereo and all(torch.equal(before[n], after[n]) for n in stereo)
+    assert any(not torch.equal(before[n], after[n]) for n in heads)
+    assert network.training and not network.features.training
+    # Adam holds the heads only.
+    trained = {id(p) for group in trainer.optimizer.param_groups for p in group["params"]}
+    assert trained == {id(p) for n, p in network.named_parameters() if n.split(".")[0] in
+                       ("rpn", "header")}  # fmt: skip
