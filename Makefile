@@ -35,7 +35,7 @@ help:
 	@echo "                                          (synthetic layouts without data; shards built first)"
 	@echo "make eval [CKPT=...] [SHARDS=...]        predict the val split, score it, write report.md"
 	@echo "make eval-vkitti2 [VKITTI2=...] [CKPT=...] the Virtual KITTI 2 depth table (synthetic layout without data)"
-	@echo "make diagnose [CKPT=...] [SHARDS=...]    proposal recall, header and disparity oracles, AP"
+	@echo "make diagnose [CKPT=...] [SHARDS=...] [DIAGNOSE_FRAMES=N]  proposal recall, header and disparity oracles, AP"
 	@echo "make ablation [ABLATION_BUDGET=epochs=8] the paper's ablation tables, one training a row"
 	@echo "make test                                 lint, format check and the test suite"
 	@echo "make bench                                speed, scaling, memory, scale projection and peers"
@@ -152,9 +152,11 @@ $(PAPER_TRAIN_OUT)/checkpoint.pt:
 	$(MAKE) train-paper
 
 DIAGNOSE_OUT ?= $(OUT)/diagnose
+# DIAGNOSE_FRAMES=N diagnoses the split's first N frames only (the whole split by default).
+DIAGNOSE_FRAMES ?=
 diagnose: setup $(RECIPE_SHARDS_PREREQ) $(if $(filter $(TRAIN_OUT)/checkpoint.pt,$(CKPT)),$(TRAIN_OUT)/checkpoint.pt)
 	$(PY) -m model.diagnose --ckpt $(CKPT) --shards $(MODEL_SHARDS) --split $(SPLIT) \
-	    --json $(DIAGNOSE_OUT)/diagnose.json
+	    --json $(DIAGNOSE_OUT)/diagnose.json $(if $(DIAGNOSE_FRAMES),--frames $(DIAGNOSE_FRAMES))
 
 $(TRAIN_OUT)/checkpoint.pt:
 	$(MAKE) train
