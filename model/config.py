@@ -96,8 +96,7 @@ class TrainConfig:
     lr_stage: str = "finetune"  # one of LEARNING_RATE_STAGES
     learning_rate: float | None = None  # None: the stage's rate
     lr_decay_epochs: tuple[int, ...] = ()  # epochs after which the rate is halved
-    head_lr_scale: float = 1.0  # the RPN's (and header's) rate is this times the network's
-    header_lr_scale: float | None = None  # the header's, if not head_lr_scale
+    head_lr_scale: float = 1.0  # the RPN's and header's rate is this times the network's
     rpn_loss: str = "focal"  # one of RPN_LOSSES: focal over every anchor, or a sampled BCE
     focal_alpha: float = 0.25  # RetinaNet's focal loss: weight of the positives
     focal_gamma: float = 2.0  # and the focusing exponent
@@ -168,12 +167,11 @@ TINY = TrainConfig(
     batch_size=2,
     epochs=36,
     lr_stage="pretrain",
-    # Measured on the CPU recipe (README): the 3D-RPN from scratch learns faster at twice the
-    # rate (at 5x its loss jumped and it never learned), the header at 5x (its confidence loss
-    # stayed flat at 2x), with focal weights balanced. Object-centred crops
-    # (object_crop_fraction 0.8) made the 3D-RPN's loss rise and its recall collapse: left at 0.
+    # Measured on the CPU recipe (README): heads from scratch learn faster at twice the rate
+    # (at 5x the 3D-RPN's loss jumped and it never learned), with focal weights balanced.
+    # Object-centred crops (object_crop_fraction 0.8) made the 3D-RPN's loss rise and its recall
+    # collapse: left at 0.
     head_lr_scale=2.0,
-    header_lr_scale=5.0,
     focal_alpha=0.5,
     checkpoint_every=100,
 )

@@ -87,7 +87,7 @@ def _paper_schedule() -> tuple[Stage, ...]:
 SCHEDULES: dict[str, tuple[Stage, ...]] = {
     "cpu": (
         Stage("disparity", ("network.detection=none", "epochs=5", "lr_stage=pretrain")),
-        Stage("detector", ("freeze_stereo=true", "epochs=8", "lr_stage=pretrain")),
+        Stage("detector", ("freeze_stereo=true", "epochs=6", "lr_stage=pretrain")),
     ),
     "joint-only": (Stage("joint", ()),),
     "paper": _paper_schedule(),

@@ -82,30 +82,21 @@ def init_distributed() -> Distributed:
     return Distributed(dist.get_rank(), dist.get_world_size(), local_rank)
 
 
-#: Modules of the detector heads, whose rates TrainConfig.head_lr_scale and header_lr_scale
-#: set apart.
+#: Modules of the detector heads, whose rate TrainConfig.head_lr_scale sets apart.
 HEAD_MODULES = ("rpn", "header")
-#: Adam's group of every other parameter (the stereo network).
-STEREO_GROUP = "stereo"
 
 
 def parameter_groups(network: torch.nn.Module, config: TrainConfig) -> list[dict[str, Any]]:
     """Adam's parameter groups of the parameters that train (freeze_stereo leaves the stereo
-    network out): the stereo network at config.lr, the 3D-RPN (trained from scratch on top of
-    it) at head_lr_scale times that, the header at header_lr_scale times (head_lr_scale's if
-    None)."""
-    header_scale = config.header_lr_scale
-    rates = {
-        STEREO_GROUP: config.lr,
-        "rpn": config.lr * config.head_lr_scale,
-        "header": config.lr * (config.head_lr_scale if header_scale is None else header_scale),
-    }
-    by_module: dict[str, list[torch.nn.Parameter]] = {module: [] for module in rates}
-    for name, parameter in network.named_parameters():
-        if parameter.requires_grad:
-            top = name.split(".")[0]
-            by_module[top if top in HEAD_MODULES else STEREO_GROUP].append(parameter)
-    return [{"params": by_module[m], "lr": rate} for m, rate in rates.items() if by_module[m]]
+    network out): the stereo network at config.lr, the detector heads (trained from scratch on
+    top of it) at head_lr_scale times that."""
+    trained = [(name, p) for name, p in network.named_parameters() if p.requires_grad]
+    heads = [p for name, p in trained if name.split(".")[0] in HEAD_MODULES]
+    body = [p for name, p in trained if name.split(".")[0] not in HEAD_MODULES]
+    groups = [{"params": body, "lr": config.lr}] if body else []
+    if heads:
+        groups.append({"params": heads, "lr": config.lr * config.head_lr_scale})
+    return groups
 
 
 class Trainer:

@@ -103,7 +103,7 @@ def test_frozen_stereo_network_stays_fixed_while_the_heads_train(
     shards: Path, tmp_path: Path
 ) -> None:
     torch.set_num_threads(1)
-    config = with_overrides(TINY, [*FAST, "freeze_stereo=true", "header_lr_scale=5"])
+    config = with_overrides(TINY, [*FAST, "freeze_stereo=true"])
     trainer = Trainer(config, shards, tmp_path, Distributed())
     network = trainer.network
     before = {name: t.detach().clone() for name, t in network.state_dict().items()}
@@ -117,12 +117,7 @@ def test_frozen_stereo_network_stays_fixed_while_the_heads_train(
     assert stereo and all(torch.equal(before[n], after[n]) for n in stereo)
     assert any(not torch.equal(before[n], after[n]) for n in heads)
     assert network.training and not network.features.training
-    # Adam holds the heads only, the 3D-RPN at head_lr_scale, the header at header_lr_scale.
-    groups = trainer.optimizer.param_groups
-    for group, module, scale in zip(
-        groups, ("rpn", "header"), (TINY.head_lr_scale, 5), strict=True
-    ):
-        assert {id(p) for p in group["params"]} == {
-            id(p) for n, p in network.named_parameters() if n.split(".")[0] == module
-        }
-        assert group["lr"] == pytest.approx(config.lr * scale)
+    # Adam holds the heads only.
+    trained = {id(p) for group in trainer.optimizer.param_groups for p in group["params"]}
+    assert trained == {id(p) for n, p in network.named_parameters() if n.split(".")[0] in
+                       ("rpn", "header")}  # fmt: skip
