@@ -11,7 +11,9 @@ channels; D = max_disparity / s levels; Hs = H / s, Ws = W / s):
    each hourglass, an aggregated cost (B, 1, D, Hs, Ws) (each the previous one plus a residual, as
    in PSMNet); DisparityRegression upsamples each to (max_disparity, H, W), softmax over d and
    soft-argmin: disparity (B, H, W) px.
-4. Detection (model.rpn, model.roi, model.header) on V or on the last aggregated cost.
+4. Detection (model.rpn, model.roi, model.header) on V or on the last aggregated cost, with
+   each voxel's rect height and depth beside it where network.voxel_geometry is set
+   (model.voxel_geometry).
 
 Grid convention (pipeline.geometry.anchors, pipeline.config.VolumeGridConfig): voxel (k, j, i)
 stands for u = s*i + (s-1)/2, v = s*j + (s-1)/2, d = s*k px in the full-resolution left (crop)
