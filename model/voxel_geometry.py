@@ -5,14 +5,13 @@ cannot tell how high above the road or how far away a voxel is, and every random
 moves the image. Yet that is what tells a car from a wall or a pole: a box about 1.5 m high
 standing on the ground, at a depth that sets its size in voxels. NetworkConfig.voxel_geometry
 gives the detector, next to V, each voxel's rect height y and depth z from the crop's own P2 and
-P3: z = fu * baseline / d (Calibration.depth_from_disparity) and y = (v - cv) z / fv, the
-pinhole inverse without P2's and P3's small translations (under 0.5 % off: no matter for a
-network input; labels and anchors use the exact Calibration.uvd_to_rect).
+P3 (Calibration.uvd_to_rect at the principal point's column, the same point for every crop of
+a frame, broadcast over the columns: P2's and P3's small translations make them vary along u by
+well under 0.5 %).
 
-Voxel (k, j, i) is the point u = s*i + (s-1)/2, v = s*j + (s-1)/2, d = s*k px of the grid
-convention (pipeline.config.VolumeGridConfig); level k = 0 (d = 0, infinitely far, no anchors)
-takes d = MIN_DISPARITY_PX instead. Channels: y / HEIGHT_SCALE_M and z / DEPTH_SCALE_M, each
-clipped to [-CHANNEL_CLIP, CHANNEL_CLIP].
+Voxel (k, j, i) is the point of VolumeGridConfig.axis_centres; level k = 0 (d = 0, infinitely
+far, no anchors) takes d = MIN_DISPARITY_PX instead. Channels: y / HEIGHT_SCALE_M and
+z / DEPTH_SCALE_M, each clipped to [-CHANNEL_CLIP, CHANNEL_CLIP].
 """
 
 from __future__ import annotations
@@ -37,13 +36,14 @@ MIN_DISPARITY_PX = 0.5
 def voxel_height_depth(
     calib: Calibration, shape: tuple[int, int, int], grid: VolumeGridConfig
 ) -> tuple[np.ndarray, np.ndarray]:
-    """shape (D, Hs, Ws) of a crop's volume -> rect y (D, Hs, 1) and z (D, 1, 1) float64 m of
-    its voxels (module docstring), to broadcast over the columns."""
-    levels, rows, _ = shape
-    v = grid.stride * np.arange(rows) + (grid.stride - 1) / 2
-    d = np.maximum(grid.disparity_stride * np.arange(levels, dtype=np.float64), MIN_DISPARITY_PX)
-    z = calib.depth_from_disparity(d)[:, None, None]
-    return (v[None, :, None] - calib.cv) / calib.fv * z, z
+    """shape (D, Hs, Ws) of a crop's volume -> rect y and z (D, Hs, 1) float64 m of its voxels
+    (module docstring), exact (Calibration.uvd_to_rect) at the principal point's column, to
+    broadcast over the columns."""
+    _, v, d = grid.axis_centres(shape)
+    d = np.maximum(d, MIN_DISPARITY_PX)
+    uvd = np.stack(np.broadcast_arrays(calib.cu, v[None, :], d[:, None]), axis=-1)
+    rect = calib.uvd_to_rect(uvd)  # (D, Hs, 3)
+    return rect[..., 1:2], rect[..., 2:3]
 
 
 def voxel_geometry(

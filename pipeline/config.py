@@ -13,6 +13,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 
 @dataclass(frozen=True)
 class LidarConfig:
@@ -55,6 +57,19 @@ class VolumeGridConfig:
     def num_disparities(self) -> int:
         """D, the number of disparity levels (48 for 192 / 4)."""
         return self.max_disparity // self.disparity_stride
+
+    def axis_centres(
+        self, voxel_shape: tuple[int, int, int]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """voxel_shape (D, Hs, Ws) -> u (Ws,), v (Hs,), d (D,) float64 px: what columns i, rows j
+        and levels k stand for (the class docstring's convention)."""
+        depth, rows, cols = voxel_shape
+        offset = (self.stride - 1) / 2
+        return (
+            self.stride * np.arange(cols) + offset,
+            self.stride * np.arange(rows) + offset,
+            self.disparity_stride * np.arange(depth, dtype=np.float64),
+        )
 
     def grid_shape(self, height: int, width: int) -> tuple[int, int, int]:
         """(D, ceil(H/stride), ceil(W/stride)) for a full-resolution image of H x W px."""

@@ -277,13 +277,7 @@ class AnchorGrid:
     @cached_property
     def axis_centres(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """u (Ws,), v (Hs,), d (D,) float64 px: what columns i, rows j and levels k stand for."""
-        depth, rows, cols = self.voxel_shape
-        offset = (self.grid.stride - 1) / 2
-        return (
-            self.grid.stride * np.arange(cols) + offset,
-            self.grid.stride * np.arange(rows) + offset,
-            self.grid.disparity_stride * np.arange(depth, dtype=np.float64),
-        )
+        return self.grid.axis_centres(self.voxel_shape)
 
     @cached_property
     def _offsets(self) -> np.ndarray:
