@@ -66,6 +66,12 @@ class NetworkConfig:
     # Detections (model.postprocess): header score threshold and bird's-eye-view NMS.
     detection_min_score: float = 0.05
     detection_nms_iou: float = 0.25  # rotated BEV IoU above which the lower-scored box goes
+    # Each detection's depth from the estimated disparity in its 2D box (model.object_depth):
+    # the median over the central surface_inner_fraction of the box is the visible surface,
+    # the centre lies surface_to_centre of the footprint's depth extent behind it.
+    depth_from_disparity: bool = False
+    surface_inner_fraction: float = 0.5
+    surface_to_centre: float = 0.35
 
     def __post_init__(self) -> None:
         choices = {"detection": DETECTION_MODES, "sampling": SAMPLING_MODES,
@@ -161,6 +167,9 @@ TINY = TrainConfig(
         rpn_channels=16,
         rpn_layers=3,
         voxel_geometry=True,
+        # Measured on the CPU recipe (README): the header does not correct proposals a level
+        # off in d; the depth the estimated disparity shows inside each box does.
+        depth_from_disparity=True,
     ),
     crop_height=128,
     crop_width=256,

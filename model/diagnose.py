@@ -41,8 +41,7 @@ from model.metrics.detections import ScoredLabels
 from model.metrics.kitti_ap import evaluate_kitti
 from model.metrics.rotated_iou import iou_3d
 from model.network import StereoObjectMatchingNet
-from model.postprocess import select_detections
-from model.predict import Detections, _padded, result_labels
+from model.predict import Detections, _padded, frame_results
 from model.rows import read_frames
 from model.samples import make_sample
 from pipeline.geometry.boxes3d import bottom_centers, wrap_angle
@@ -150,8 +149,9 @@ def diagnose(
             detections = Detections(*(outputs[k][: len(outputs["rois"][0])].double().numpy()
                                       for k in ("header_center", "header_size",
                                                 "header_rotation_y", "header_score")))  # fmt: skip
-            labels, scores = result_labels(detections, calib, row.width, row.height, object_type)
-            labels, scores = select_detections(labels, scores, config.network)
+            estimate = outputs["disparity"][0, : row.height, : row.width].double().numpy()
+            labels, scores = frame_results(detections, estimate, calib, object_type,
+                                           config.network)  # fmt: skip
             tally.detections[guide][row.frame_id] = ScoredLabels(labels, scores)
             if len(targets):
                 oracle = network.detect(batch, stereo, rois=[targets], roi_disparity=disparity)

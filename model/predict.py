@@ -4,8 +4,10 @@ For every frame of the chosen shards, in OUT:
 - disparity/<frame>.png: the estimated disparity, KITTI uint16 PNG (256 d, 0 = none);
 - data/<frame>.txt: KITTI result lines `type truncated occluded alpha x1 y1 x2 y2 h w l x y z
   rotation_y score` (truncated and occluded -1), from the header's (u, v, d) centre, size and yaw
-  decoded into rect coordinates with the frame's own P2/P3, above the score threshold and after
-  bird's-eye-view NMS (model.postprocess) (location at the bottom-face centre,
+  (where NetworkConfig.depth_from_disparity is set, the centre's d from the estimated disparity
+  inside the box: model.object_depth) decoded into rect coordinates with the frame's own P2/P3,
+  above the score threshold and after bird's-eye-view NMS (model.postprocess) (location at the
+  bottom-face centre,
   2D box from the projected corners clipped to the image, alpha = rotation_y - atan2(x, z));
 - gt_label_2/<frame>.txt and gt_disparity/<frame>.png: the shards' labels and LiDAR disparity, and
   gt_dense_disparity/<frame>.png the dense ground truth where the shards hold one (synthetic
@@ -16,6 +18,7 @@ For every frame of the chosen shards, in OUT:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -28,9 +31,10 @@ from tqdm import tqdm
 from model.batch import to_device
 from model.checkpoint import load_checkpoint
 from model.collate import collate
-from model.config import TrainConfig, with_overrides
+from model.config import NetworkConfig, TrainConfig, with_overrides
 from model.data import check_shards, shard_files
 from model.network import INPUT_MULTIPLE, StereoObjectMatchingNet
+from model.object_depth import centre_disparity, inner_boxes, surface_disparity
 from model.postprocess import select_detections
 from model.rows import read_frames
 from model.samples import make_sample
@@ -64,20 +68,28 @@ class Detections:
     score: np.ndarray  # (N,) in [0, 1]
 
 
+def detection_corners(detections: Detections, calib: Calibration) -> tuple[np.ndarray, np.ndarray]:
+    """Detections with d > 0 -> location (N, 3) rect m (bottom-face centre) and corners
+    (N, 8, 3) rect m, from P2/P3."""
+    location = bottom_centers(detections.size, calib.uvd_to_rect(detections.center_uvd))
+    return location, box_corners(detections.size, location, detections.rotation_y)
+
+
+def _rows(detections: Detections, rows: np.ndarray) -> Detections:
+    return Detections(*(getattr(detections, f.name)[rows] for f in dataclasses.fields(Detections)))
+
+
 def result_labels(
     detections: Detections, calib: Calibration, width: int, height: int, object_type: str
 ) -> tuple[ObjectLabels, np.ndarray]:
     """Detections -> KITTI result objects and their scores (M,): location, 2D box clipped to
     the image and alpha, from P2; detections below MIN_SCORE or behind the camera dropped."""
     keep = (detections.score >= MIN_SCORE) & (detections.center_uvd[:, 2] > 0)
-    center = calib.uvd_to_rect(detections.center_uvd[keep])
-    size = detections.size[keep]
-    location = bottom_centers(size, center)
-    yaw = detections.rotation_y[keep]
-    corners = box_corners(size, location, yaw)
+    kept = _rows(detections, np.flatnonzero(keep))
+    location, corners = detection_corners(kept, calib)
     in_front = corners[..., 2].min(axis=1) > 0
     corners, location = corners[in_front], location[in_front]
-    size, yaw = size[in_front], yaw[in_front]
+    size, yaw = kept.size[in_front], kept.rotation_y[in_front]
     bbox = clip_boxes_2d(projected_boxes_2d(calib, corners), width, height)
     count = len(location)
     labels = ObjectLabels(
@@ -90,8 +102,50 @@ def result_labels(
         location=location,
         rotation_y=yaw,
     )
-    scores = detections.score[keep][in_front]
-    return labels, scores
+    return labels, kept.score[in_front]
+
+
+def with_surface_depth(
+    detections: Detections,
+    disparity: np.ndarray,
+    calib: Calibration,
+    network: NetworkConfig,
+) -> Detections:
+    """Detections and the estimated disparity (H, W) px of their frame -> the detections with
+    the centre disparity of model.object_depth wherever their 2D box (in front of the camera)
+    shows one; the others unchanged."""
+    height, width = disparity.shape
+    rows = np.flatnonzero(detections.center_uvd[:, 2] > 0)
+    subset = _rows(detections, rows)
+    _, corners = detection_corners(subset, calib)
+    in_front = corners[..., 2].min(axis=1) > 0
+    rows, corners = rows[in_front], corners[in_front]
+    boxes = clip_boxes_2d(projected_boxes_2d(calib, corners), width, height)
+    ranges = inner_boxes(boxes, network.surface_inner_fraction, width, height)
+    surface = surface_disparity(disparity, ranges)
+    size, yaw = detections.size[rows], detections.rotation_y[rows]
+    centre = centre_disparity(surface, size, yaw, calib, network.surface_to_centre)
+    found = np.isfinite(centre) & (centre > 0)
+    center_uvd = detections.center_uvd.copy()
+    center_uvd[rows[found], 2] = centre[found]
+    return dataclasses.replace(detections, center_uvd=center_uvd)
+
+
+def frame_results(
+    detections: Detections,
+    disparity: np.ndarray,
+    calib: Calibration,
+    object_type: str,
+    network: NetworkConfig,
+) -> tuple[ObjectLabels, np.ndarray]:
+    """The header's detections of one frame and its estimated disparity (H, W) px -> the result
+    objects and scores written for it: surface depth (network.depth_from_disparity), rect
+    objects, score threshold and BEV NMS (model.postprocess)."""
+    if network.depth_from_disparity:
+        detections = with_surface_depth(detections, disparity, calib, network)
+    height, width = disparity.shape
+    labels, scores = result_labels(detections, calib, width, height, object_type)
+    return select_detections(labels, scores, network)
 
 
 def _padded(size: int) -> int:
@@ -129,8 +183,9 @@ def predict(
                 outputs["header_rotation_y"].float().numpy().astype(np.float64),
                 outputs["header_score"].float().numpy().astype(np.float64),
             )
-            labels, scores = result_labels(detections, calib, row.width, row.height, object_type)
-            labels, scores = select_detections(labels, scores, config.network)
+            labels, scores = frame_results(
+                detections, disparity, calib, object_type, config.network
+            )
             text = labels.to_text(scores)
         atomic_write_bytes(out_dir / "data" / f"{name}.txt", text.encode())
         gt = truth.labels.to_text()

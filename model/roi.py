@@ -85,7 +85,7 @@ def _sample_levels(volume: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     dtype = working_dtype(volume)
     sampled = F.grid_sample(volume[None].to(dtype), where.to(dtype), mode="bilinear",
                             padding_mode="zeros", align_corners=True)  # fmt: skip
-    return sampled[0].view(-1, count, size, size, size).transpose(0, 1)
+    return sampled[0].view(len(volume), count, size, size, size).transpose(0, 1)
 
 
 def cubic_weights(fraction: torch.Tensor) -> list[torch.Tensor]:
