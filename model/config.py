@@ -48,6 +48,8 @@ class NetworkConfig:
     # The detector also reads each voxel's rect height and depth (model.voxel_geometry).
     voxel_geometry: bool = False
     roi_size: int = 16  # R: RoIs are sampled onto R x R x R grids
+    # The header's yaw from the RoI's metric shape by a small MLP (model.header).
+    yaw_from_roi_shape: bool = False
     rpn_channels: int = 0  # hidden width of the 3D-RPN head (0: volume_channels)
     rpn_layers: int = 1  # 3D convolutions of the head, dilations 1, 2, 4, ...
     pre_nms_proposals: int = 4000  # top-scoring anchors decoded per image before NMS
@@ -170,6 +172,7 @@ TINY = TrainConfig(
         # Measured on the CPU recipe (README): the header does not correct proposals a level
         # off in d; the depth the estimated disparity shows inside each box does.
         depth_from_disparity=True,
+        yaw_from_roi_shape=True,
     ),
     crop_height=128,
     crop_width=256,

@@ -11,6 +11,13 @@ Fusion (NetworkConfig.fusion), of RoISamples (model.roi):
 - "none": the features as sampled.
 Guides are detached: the disparity enters the detector as an input, not as a gradient path.
 
+Yaw (NetworkConfig.yaw_from_roi_shape): the RoI grid is normalised to R x R x R cells, so the
+convolutions cannot tell a car seen from behind (1.6 m wide, 3.9 m deep) from one seen side on
+(3.9 m wide, 1.6 m deep): both show a flat surface across the RoI. The RoI's own metric shape
+does (roi_shape_features: width and height in metres, relative depth extent, bearing and depth),
+and a small MLP of it alone predicts the two yaw columns of the code. Measured on the CPU recipe
+(README): from the pooled convolutions the header learnt one constant yaw (along the road).
+
 Predictions per RoI (targets in model.losses):
 - header_logits (N,): confidence logit (binary cross-entropy);
 - header_codes (N, 8): the object's code against its RoI (pipeline.geometry.object_code: centre
@@ -28,7 +35,7 @@ from torch import nn
 from model.config import NetworkConfig
 from model.roi import RoISamples, occupancy
 from pipeline.config import PipelineConfig
-from pipeline.geometry.object_code import CODE_COLUMNS, decode_objects
+from pipeline.geometry.object_code import CODE_COLUMNS, YAW_SIN, decode_objects
 from pipeline.geometry.uvd import D_AXIS
 
 #: Outputs per RoI: the confidence logit, then the object code.
@@ -39,6 +46,13 @@ HEADER_OUTPUTS = 1 + CODE_COLUMNS
 GUIDE_WIDTH, BODY_WIDTH, FC_WIDTH = 1, 2, 8
 #: The header's convolutions pool the RoI down to this many cells per axis.
 POOLED_CELLS = 2
+#: Hidden width of the yaw MLP of the RoI shape (two hidden layers).
+YAW_HIDDEN = 32
+#: roi_shape_features columns; the camera columns roi_camera gives per RoI.
+SHAPE_FEATURES = 5
+CAMERA_COLUMNS = ("fu", "fv", "cu", "baseline")
+#: Extents (px) are clamped to this before logarithms (padded RoIs are never this thin).
+MIN_EXTENT_PX = 1e-3
 
 
 class NormalizationFusion(nn.Module):
@@ -65,6 +79,37 @@ def _guide(samples: RoISamples, fusion: str, size: int) -> torch.Tensor:
     d_min, d_max = boxes[:, D_AXIS, None, None], boxes[:, D_AXIS + 3, None, None]
     normalised = (disparity - d_min) / (d_max - d_min)
     return normalised[:, None, None].expand(-1, 1, size, size, size)
+
+
+def roi_camera(P2: torch.Tensor, P3: torch.Tensor, counts: list[int]) -> torch.Tensor:
+    """P2, P3 (B, 3, 4) of a batch, RoIs per image counts (B) -> (N, 4) float32 fu px, fv px,
+    cu px, baseline m of each RoI's image (CAMERA_COLUMNS)."""
+    fu, fv, cu = P2[:, 0, 0], P2[:, 1, 1], P2[:, 0, 2]
+    baseline = (P2[:, 0, 3] - P3[:, 0, 3]) / fu
+    camera = torch.stack([fu, fv, cu, baseline], dim=1).float()
+    return camera.repeat_interleave(torch.as_tensor(counts, device=camera.device), dim=0)
+
+
+def roi_shape_features(boxes: torch.Tensor, camera: torch.Tensor) -> torch.Tensor:
+    """boxes (N, 6) padded px, camera (N, 4) of roi_camera -> (N, 5) float32: log width and log
+    height at the centre's depth (m), log relative depth extent (d_max - d_min) / d, bearing
+    tangent (u - cu) / fu and log depth (m)."""
+    boxes = boxes.float()
+    fu, fv, cu, baseline = camera.float().unbind(1)
+    extent = (boxes[:, 3:] - boxes[:, :3]).clamp(min=MIN_EXTENT_PX)
+    centre = (boxes[:, :3] + boxes[:, 3:]) / 2
+    disparity = centre[:, D_AXIS].clamp(min=MIN_EXTENT_PX)
+    depth = fu * baseline / disparity
+    return torch.stack(
+        [
+            torch.log(extent[:, 0] * depth / fu),
+            torch.log(extent[:, 1] * depth / fv),
+            torch.log(extent[:, D_AXIS] / disparity),
+            (centre[:, 0] - cu) / fu,
+            torch.log(depth),
+        ],
+        dim=1,
+    )
 
 
 class HeaderNetwork(nn.Module):
@@ -94,9 +139,21 @@ class HeaderNetwork(nn.Module):
             nn.Linear(body * POOLED_CELLS**3, FC_WIDTH * width), relu,
             nn.Linear(FC_WIDTH * width, HEADER_OUTPUTS),
         )  # fmt: skip
+        self.yaw = (
+            nn.Sequential(
+                nn.Linear(SHAPE_FEATURES, YAW_HIDDEN), nn.ReLU(inplace=True),
+                nn.Linear(YAW_HIDDEN, YAW_HIDDEN), nn.ReLU(inplace=True),
+                nn.Linear(YAW_HIDDEN, 2),
+            )
+            if config.yaw_from_roi_shape
+            else None
+        )  # fmt: skip
 
-    def forward(self, samples: RoISamples, boxes: torch.Tensor) -> dict[str, torch.Tensor]:
-        """samples of N RoIs, boxes (N, 6) px -> the predictions of the module docstring."""
+    def forward(
+        self, samples: RoISamples, boxes: torch.Tensor, camera: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        """samples of N RoIs, boxes (N, 6) px, camera (N, 4) of roi_camera -> the predictions
+        of the module docstring."""
         features = samples.features
         if not len(features):
             out = features.new_zeros(0, HEADER_OUTPUTS)
@@ -104,6 +161,9 @@ class HeaderNetwork(nn.Module):
             if self.fuse is not None:
                 features = self.fuse(features, _guide(samples, self.fusion, self.size))
             out = self.body(features).float()  # float32 also under autocast
+            if self.yaw is not None:
+                yaw = self.yaw(roi_shape_features(boxes.detach(), camera)).float()
+                out = torch.cat([out[:, : 1 + YAW_SIN], yaw], dim=1)
         codes, logits = out[:, CODE], out[:, CONFIDENCE]
         centre, size, rotation_y = decode_objects(
             codes.detach(), boxes.detach().float(), self.reference_size

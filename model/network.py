@@ -34,7 +34,7 @@ import torch.nn.functional as F  # noqa: N812 - PyTorch's own spelling
 from torch import nn
 
 from model.config import NetworkConfig
-from model.header import HeaderNetwork
+from model.header import HeaderNetwork, roi_camera
 from model.roi import roi_select
 from model.roi_sampling import sample_rois
 from model.rpn import RPNHead, crop_anchor_grids, propose
@@ -421,5 +421,6 @@ class StereoObjectMatchingNet(nn.Module):
         samples = roi_select(source, guide.detach(), rois, self.config,
                              self.pipeline_config.grid)  # fmt: skip
         outputs["rois"] = rois
-        outputs.update(self.header(samples, torch.cat(rois)))
+        camera = roi_camera(batch["P2"], batch["P3"], [len(r) for r in rois])
+        outputs.update(self.header(samples, torch.cat(rois), camera.to(source.device)))
         return outputs
