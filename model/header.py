@@ -35,6 +35,7 @@ from torch import nn
 from model.config import NetworkConfig
 from model.roi import RoISamples, occupancy
 from pipeline.config import PipelineConfig
+from pipeline.geometry.calibration import Calibration
 from pipeline.geometry.object_code import CODE_COLUMNS, YAW_SIN, decode_objects
 from pipeline.geometry.uvd import D_AXIS
 
@@ -83,11 +84,14 @@ def _guide(samples: RoISamples, fusion: str, size: int) -> torch.Tensor:
 
 def roi_camera(P2: torch.Tensor, P3: torch.Tensor, counts: list[int]) -> torch.Tensor:
     """P2, P3 (B, 3, 4) of a batch, RoIs per image counts (B) -> (N, 4) float32 fu px, fv px,
-    cu px, baseline m of each RoI's image (CAMERA_COLUMNS)."""
-    fu, fv, cu = P2[:, 0, 0], P2[:, 1, 1], P2[:, 0, 2]
-    baseline = (P2[:, 0, 3] - P3[:, 0, 3]) / fu
-    camera = torch.stack([fu, fv, cu, baseline], dim=1).float()
-    return camera.repeat_interleave(torch.as_tensor(counts, device=camera.device), dim=0)
+    cu px, baseline m of each RoI's image (CAMERA_COLUMNS, pipeline.geometry.calibration)."""
+    cameras = []
+    for p2, p3 in zip(P2.detach().cpu().double().numpy(), P3.detach().cpu().double().numpy(),
+                      strict=True):  # fmt: skip
+        calib = Calibration.from_projections(p2, p3)
+        cameras.append([getattr(calib, name) for name in CAMERA_COLUMNS])
+    camera = torch.tensor(cameras, dtype=torch.float32).reshape(-1, len(CAMERA_COLUMNS))
+    return camera.repeat_interleave(torch.as_tensor(counts, dtype=torch.int64), dim=0)
 
 
 def roi_shape_features(boxes: torch.Tensor, camera: torch.Tensor) -> torch.Tensor:
