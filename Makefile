@@ -33,7 +33,7 @@ help:
 	@echo "make train-paper [SCENEFLOW=...] [RAW=... SPLIT=eigen_train_list] [OBJECT=...] [PRESET=tiny|full] [ARGS=...]"
 	@echo "                                          the paper's three stages: Scene Flow, KITTI raw, KITTI object"
 	@echo "                                          (synthetic layouts without data; shards built first)"
-	@echo "make eval [CKPT=...] [SHARDS=...]        predict the val split, score it, write report.md"
+	@echo "make eval [CKPT=...] [SHARDS=...] [EVAL_ARGS=...]  predict the val split, score it, write report.md"
 	@echo "make eval-vkitti2 [VKITTI2=...] [CKPT=...] the Virtual KITTI 2 depth table (synthetic layout without data)"
 	@echo "make diagnose [CKPT=...] [SHARDS=...] [DIAGNOSE_FRAMES=N]  proposal recall, header and disparity oracles, AP"
 	@echo "make ablation [ABLATION_BUDGET=epochs=8] the paper's ablation tables, one training a row"
@@ -126,12 +126,16 @@ CKPT     ?= $(TRAIN_OUT)/checkpoint.pt
 SPLIT    ?= val
 PRED_OUT ?= $(OUT)/predict
 EVAL_OUT ?= $(OUT)/eval
+# EVAL_ARGS='network.key=value ...': prediction settings over the checkpoint's own (make eval,
+# make diagnose), e.g. a post-processing step the checkpoint was trained before.
+EVAL_ARGS ?=
 predict: setup $(RECIPE_SHARDS_PREREQ)
 	$(PY) -m model.predict --ckpt $(CKPT) --shards $(MODEL_SHARDS) --split $(SPLIT) --out $(PRED_OUT)
 
 # Without CKPT, evaluate the model `make train` trains (training it first if needed).
 eval: setup $(RECIPE_SHARDS_PREREQ) $(if $(filter $(TRAIN_OUT)/checkpoint.pt,$(CKPT)),$(TRAIN_OUT)/checkpoint.pt)
-	$(PY) -m model.report --ckpt $(CKPT) --shards $(MODEL_SHARDS) --split $(SPLIT) --out $(EVAL_OUT)
+	$(PY) -m model.report --ckpt $(CKPT) --shards $(MODEL_SHARDS) --split $(SPLIT) --out $(EVAL_OUT) \
+	    $(EVAL_ARGS)
 
 # make eval-vkitti2: the paper's Virtual KITTI 2 evaluation (no fine-tuning) of CKPT, default the
 # train-paper model, on VKITTI2's VKITTI2_SPLIT variation (the synthetic layout without VKITTI2),
@@ -156,7 +160,8 @@ DIAGNOSE_OUT ?= $(OUT)/diagnose
 DIAGNOSE_FRAMES ?=
 diagnose: setup $(RECIPE_SHARDS_PREREQ) $(if $(filter $(TRAIN_OUT)/checkpoint.pt,$(CKPT)),$(TRAIN_OUT)/checkpoint.pt)
 	$(PY) -m model.diagnose --ckpt $(CKPT) --shards $(MODEL_SHARDS) --split $(SPLIT) \
-	    --json $(DIAGNOSE_OUT)/diagnose.json $(if $(DIAGNOSE_FRAMES),--frames $(DIAGNOSE_FRAMES))
+	    --json $(DIAGNOSE_OUT)/diagnose.json $(if $(DIAGNOSE_FRAMES),--frames $(DIAGNOSE_FRAMES)) \
+	    $(EVAL_ARGS)
 
 $(TRAIN_OUT)/checkpoint.pt:
 	$(MAKE) train

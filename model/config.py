@@ -74,6 +74,9 @@ class NetworkConfig:
     depth_from_disparity: bool = False
     surface_inner_fraction: float = 0.5
     surface_to_centre: float = 0.35
+    # Each detection's yaw and ground position fitted to the rect points of the estimated
+    # disparity around it (model.footprint_fit).
+    footprint_from_disparity: bool = False
 
     def __post_init__(self) -> None:
         choices = {"detection": DETECTION_MODES, "sampling": SAMPLING_MODES,
@@ -172,6 +175,7 @@ TINY = TrainConfig(
         # Measured on the CPU recipe (README): the header does not correct proposals a level
         # off in d; the depth the estimated disparity shows inside each box does.
         depth_from_disparity=True,
+        footprint_from_disparity=True,
         yaw_from_roi_shape=True,
     ),
     crop_height=128,

@@ -33,6 +33,7 @@ from model.checkpoint import load_checkpoint
 from model.collate import collate
 from model.config import NetworkConfig, TrainConfig, with_overrides
 from model.data import check_shards, shard_files
+from model.footprint_fit import fit_box
 from model.network import INPUT_MULTIPLE, StereoObjectMatchingNet
 from model.object_depth import centre_disparity, inner_boxes, surface_disparity
 from model.postprocess import select_detections
@@ -41,9 +42,11 @@ from model.samples import make_sample
 from pipeline.geometry.boxes3d import (
     alpha_from_rotation_y,
     bottom_centers,
+    box_centers,
     box_corners,
     clip_boxes_2d,
     projected_boxes_2d,
+    wrap_angle,
 )
 from pipeline.geometry.calibration import Calibration
 from pipeline.io.labels import ObjectLabels
@@ -105,6 +108,18 @@ def result_labels(
     return labels, kept.score[in_front]
 
 
+def _boxes_in_image(
+    detections: Detections, calib: Calibration, width: int, height: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Detections -> the rows (M,) int64 wholly in front of the camera, their locations (M, 3)
+    rect m and their projected 2D boxes (M, 4) px clipped to the image."""
+    rows = np.flatnonzero(detections.center_uvd[:, 2] > 0)
+    location, corners = detection_corners(_rows(detections, rows), calib)
+    in_front = corners[..., 2].min(axis=1) > 0
+    boxes = clip_boxes_2d(projected_boxes_2d(calib, corners[in_front]), width, height)
+    return rows[in_front], location[in_front], boxes
+
+
 def with_surface_depth(
     detections: Detections,
     disparity: np.ndarray,
@@ -115,12 +130,7 @@ def with_surface_depth(
     the centre disparity of model.object_depth wherever their 2D box (in front of the camera)
     shows one; the others unchanged."""
     height, width = disparity.shape
-    rows = np.flatnonzero(detections.center_uvd[:, 2] > 0)
-    subset = _rows(detections, rows)
-    _, corners = detection_corners(subset, calib)
-    in_front = corners[..., 2].min(axis=1) > 0
-    rows, corners = rows[in_front], corners[in_front]
-    boxes = clip_boxes_2d(projected_boxes_2d(calib, corners), width, height)
+    rows, _, boxes = _boxes_in_image(detections, calib, width, height)
     ranges = inner_boxes(boxes, network.surface_inner_fraction, width, height)
     surface = surface_disparity(disparity, ranges)
     size, yaw = detections.size[rows], detections.rotation_y[rows]
@@ -129,6 +139,43 @@ def with_surface_depth(
     center_uvd = detections.center_uvd.copy()
     center_uvd[rows[found], 2] = centre[found]
     return dataclasses.replace(detections, center_uvd=center_uvd)
+
+
+def with_fitted_footprint(
+    detections: Detections, disparity: np.ndarray, calib: Calibration
+) -> Detections:
+    """Detections and the estimated disparity (H, W) px of their frame -> the detections with
+    the yaw and ground position of model.footprint_fit wherever their pixels show enough of
+    the car; size, height and the others unchanged. Of the two yaws of one footprint (pi
+    apart) the one nearer the header's is kept, since the points cannot tell front from back."""
+    height, width = disparity.shape
+    rows, locations, _ = _boxes_in_image(detections, calib, width, height)
+    center_uvd = detections.center_uvd.copy()
+    rotation_y = detections.rotation_y.copy()
+    for row, location in zip(rows, locations, strict=True):
+        size = detections.size[row]
+        fit = fit_box(disparity, calib, location, size, rotation_y[row])
+        if fit is None:
+            continue
+        turned = wrap_angle(fit.rotation_y - rotation_y[row])
+        rotation_y[row] = wrap_angle(rotation_y[row] + wrap_angle(2 * turned) / 2)
+        moved = np.array([[fit.centre_xz[0], location[1], fit.centre_xz[1]]])
+        center_uvd[row] = calib.project_rect_to_uvd(box_centers(size[None], moved))[0]
+    return dataclasses.replace(detections, center_uvd=center_uvd, rotation_y=rotation_y)
+
+
+def detections_of_labels(
+    labels: ObjectLabels, scores: np.ndarray, calib: Calibration
+) -> Detections:
+    """Result objects in front of the camera and their scores (N,) -> Detections (the inverse of
+    result_labels but for the 2D box and alpha, which result_labels derives)."""
+    centres = box_centers(labels.dimensions, labels.location)
+    return Detections(
+        calib.project_rect_to_uvd(centres).reshape(-1, 3),
+        np.asarray(labels.dimensions, dtype=np.float64).reshape(-1, 3),
+        np.asarray(labels.rotation_y, dtype=np.float64),
+        np.asarray(scores, dtype=np.float64),
+    )
 
 
 def frame_results(
@@ -140,12 +187,20 @@ def frame_results(
 ) -> tuple[ObjectLabels, np.ndarray]:
     """The header's detections of one frame and its estimated disparity (H, W) px -> the result
     objects and scores written for it: surface depth (network.depth_from_disparity), rect
-    objects, score threshold and BEV NMS (model.postprocess)."""
+    objects, score threshold and BEV NMS (model.postprocess); then, with
+    network.footprint_from_disparity, the survivors' footprints fitted and NMS once more (a
+    fit costs tens of ms, so duplicates go first)."""
     if network.depth_from_disparity:
         detections = with_surface_depth(detections, disparity, calib, network)
     height, width = disparity.shape
     labels, scores = result_labels(detections, calib, width, height, object_type)
-    return select_detections(labels, scores, network)
+    labels, scores = select_detections(labels, scores, network)
+    if network.footprint_from_disparity:
+        survivors = detections_of_labels(labels, scores, calib)
+        fitted = with_fitted_footprint(survivors, disparity, calib)
+        labels, scores = result_labels(fitted, calib, width, height, object_type)
+        labels, scores = select_detections(labels, scores, network)
+    return labels, scores
 
 
 def _padded(size: int) -> int:

@@ -294,9 +294,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--shards", required=True)
     parser.add_argument("--split", default="val")
     parser.add_argument("--out", required=True)
+    parser.add_argument("overrides", nargs="*", help="prediction settings as key=value")
     args = parser.parse_args(argv)
     out_dir = Path(args.out)
-    scores = evaluate_checkpoint(Path(args.ckpt), Path(args.shards), out_dir, args.split)
+    scores = evaluate_checkpoint(Path(args.ckpt), Path(args.shards), out_dir, args.split,
+                                 args.overrides)  # fmt: skip
     figures = [Path(p) for p in scores["figures"]]
     path = write_report(out_dir, f"Evaluation of {args.ckpt}", {"this model": scores},
                         figures=figures)  # fmt: skip

@@ -14,7 +14,8 @@ from model.object_depth import (
     inner_boxes,
     surface_disparity,
 )
-from model.predict import Detections, with_surface_depth
+from model.predict import Detections, with_fitted_footprint, with_surface_depth
+from pipeline.geometry.boxes3d import box_centers, wrap_angle
 from pipeline.io.png import decode_disparity_png
 from pipeline.io.rows import calibration_from_row, labels_from_objects
 
@@ -80,3 +81,33 @@ def test_surface_depth_recovers_a_car_placed_a_level_off(synthetic_shards: Path)
     before, after = np.array(cases).T
     assert np.median(after) < 0.5 * np.median(before), (before, after)
     assert np.median(after) < 1.0, after
+
+
+def test_footprint_fit_recovers_yaw_and_centre(synthetic_shards: Path) -> None:
+    """Unoccluded labelled cars of real synthetic frames, their header yaw turned by a quarter
+    turn (a car from behind taken for one side on) and their centre moved 0.6 m, are put back by
+    the footprint fitted to the frame's exact dense disparity (model.footprint_fit)."""
+    yaw_errors, centre_errors, moved_errors = [], [], []
+    for path in sorted((synthetic_shards / "val").glob("*.parquet")):
+        for row in pq.read_table(path).to_pylist():
+            calib = calibration_from_row(row)
+            objects = labels_from_objects(row["objects"])
+            disparity = decode_disparity_png(row["disparity_dense_png"])
+            for n, obj in enumerate(row["objects"]):
+                if obj["type"] != "Car" or not obj["in_volume"] or obj["occluded"] > 0:
+                    continue
+                box = slice(n, n + 1)
+                true_centre = box_centers(objects.dimensions[box], objects.location[box])
+                moved = calib.project_rect_to_uvd(true_centre + [0.6, 0.0, 0.0])
+                turned = objects.rotation_y[n : n + 1] + np.pi / 2
+                detections = Detections(moved, objects.dimensions[n : n + 1], turned, np.ones(1))
+                fitted = with_fitted_footprint(detections, disparity, calib)
+                yaw_error = wrap_angle(fitted.rotation_y - objects.rotation_y[n : n + 1])
+                yaw_errors.append(abs(wrap_angle(2 * yaw_error[0])) / 2)  # a pi turn is the same
+                centre = calib.uvd_to_rect(fitted.center_uvd)
+                centre_errors.append(np.hypot(*(centre - true_centre)[0, [0, 2]]))
+                moved_errors.append(np.hypot(*(calib.uvd_to_rect(moved) - true_centre)[0, [0, 2]]))
+    assert len(yaw_errors) >= 3, "the synthetic val frames hold unoccluded cars"
+    assert np.median(yaw_errors) < 0.1, yaw_errors
+    assert np.mean(np.array(yaw_errors) < 0.3) >= 0.75, yaw_errors
+    assert np.median(centre_errors) < 0.5 * np.median(moved_errors), (centre_errors, moved_errors)
