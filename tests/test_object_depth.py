@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,8 @@ from model.object_depth import (
 )
 from model.predict import Detections, with_fitted_footprint, with_surface_depth
 from pipeline.geometry.boxes3d import box_centers, wrap_angle
+from pipeline.geometry.calibration import Calibration
+from pipeline.io.labels import ObjectLabels
 from pipeline.io.png import decode_disparity_png
 from pipeline.io.rows import calibration_from_row, labels_from_objects
 
@@ -53,30 +56,39 @@ def test_centre_disparity_moves_the_surface_back_by_the_footprint_share(
     assert np.isnan(centre_disparity(np.array([np.nan]), size[:1], yaw[:1], calib, 0.5)[0])
 
 
+def _unoccluded_cars(
+    paths: list[Path],
+) -> Iterator[tuple[Calibration, ObjectLabels, np.ndarray, int, dict]]:
+    """(calibration, labels, exact dense disparity, label row, object) of every unoccluded Car
+    in the volume of the shard files' frames."""
+    for path in paths:
+        for row in pq.read_table(path).to_pylist():
+            calib = calibration_from_row(row)
+            objects = labels_from_objects(row["objects"])
+            disparity = decode_disparity_png(row["disparity_dense_png"])
+            for n, obj in enumerate(row["objects"]):
+                if obj["type"] == "Car" and obj["in_volume"] and obj["occluded"] == 0:
+                    yield calib, objects, disparity, n, obj
+
+
 def test_surface_depth_recovers_a_car_placed_a_level_off(synthetic_shards: Path) -> None:
     """A labelled car of a real synthetic frame, its header centre moved one volume level (4 px)
     in d, is put back near its true depth by the frame's exact dense disparity."""
-    table = pq.read_table(next((synthetic_shards / "val").glob("*.parquet"))).to_pylist()
+    first = [next((synthetic_shards / "val").glob("*.parquet"))]
     cases = []
-    for row in table:
-        calib = calibration_from_row(row)
-        objects = labels_from_objects(row["objects"])
-        disparity = decode_disparity_png(row["disparity_dense_png"])
-        for n, obj in enumerate(row["objects"]):
-            if obj["type"] != "Car" or not obj["in_volume"] or obj["occluded"] > 0:
-                continue
-            centre = np.array([obj["uvd_center"]])
-            true_depth = calib.uvd_to_rect(centre)[0, 2]
-            moved = centre + [0.0, 0.0, 4.0]
-            detections = Detections(moved, objects.dimensions[n : n + 1],
-                                    objects.rotation_y[n : n + 1], np.array([0.9]))  # fmt: skip
-            refined = with_surface_depth(detections, disparity, calib, TINY.network)
-            depth = calib.uvd_to_rect(refined.center_uvd)[0, 2]
-            moved_depth = calib.uvd_to_rect(moved)[0, 2]
-            np.testing.assert_allclose(refined.center_uvd[0, :2], centre[0, :2])  # same ray
-            cases.append((abs(moved_depth - true_depth), abs(depth - true_depth)))
-            empty = with_surface_depth(detections, np.zeros_like(disparity), calib, TINY.network)
-            np.testing.assert_array_equal(empty.center_uvd, moved)  # nothing measured: kept
+    for calib, objects, disparity, n, obj in _unoccluded_cars(first):
+        centre = np.array([obj["uvd_center"]])
+        true_depth = calib.uvd_to_rect(centre)[0, 2]
+        moved = centre + [0.0, 0.0, 4.0]
+        detections = Detections(moved, objects.dimensions[n : n + 1],
+                                objects.rotation_y[n : n + 1], np.array([0.9]))  # fmt: skip
+        refined = with_surface_depth(detections, disparity, calib, TINY.network)
+        depth = calib.uvd_to_rect(refined.center_uvd)[0, 2]
+        moved_depth = calib.uvd_to_rect(moved)[0, 2]
+        np.testing.assert_allclose(refined.center_uvd[0, :2], centre[0, :2])  # same ray
+        cases.append((abs(moved_depth - true_depth), abs(depth - true_depth)))
+        empty = with_surface_depth(detections, np.zeros_like(disparity), calib, TINY.network)
+        np.testing.assert_array_equal(empty.center_uvd, moved)  # nothing measured: kept
     assert cases, "the synthetic val frames hold unoccluded cars"
     before, after = np.array(cases).T
     assert np.median(after) < 0.5 * np.median(before), (before, after)
@@ -88,25 +100,19 @@ def test_footprint_fit_recovers_yaw_and_centre(synthetic_shards: Path) -> None:
     turn (a car from behind taken for one side on) and their centre moved 0.6 m, are put back by
     the footprint fitted to the frame's exact dense disparity (model.footprint_fit)."""
     yaw_errors, centre_errors, moved_errors = [], [], []
-    for path in sorted((synthetic_shards / "val").glob("*.parquet")):
-        for row in pq.read_table(path).to_pylist():
-            calib = calibration_from_row(row)
-            objects = labels_from_objects(row["objects"])
-            disparity = decode_disparity_png(row["disparity_dense_png"])
-            for n, obj in enumerate(row["objects"]):
-                if obj["type"] != "Car" or not obj["in_volume"] or obj["occluded"] > 0:
-                    continue
-                box = slice(n, n + 1)
-                true_centre = box_centers(objects.dimensions[box], objects.location[box])
-                moved = calib.project_rect_to_uvd(true_centre + [0.6, 0.0, 0.0])
-                turned = objects.rotation_y[n : n + 1] + np.pi / 2
-                detections = Detections(moved, objects.dimensions[n : n + 1], turned, np.ones(1))
-                fitted = with_fitted_footprint(detections, disparity, calib)
-                yaw_error = wrap_angle(fitted.rotation_y - objects.rotation_y[n : n + 1])
-                yaw_errors.append(abs(wrap_angle(2 * yaw_error[0])) / 2)  # a pi turn is the same
-                centre = calib.uvd_to_rect(fitted.center_uvd)
-                centre_errors.append(np.hypot(*(centre - true_centre)[0, [0, 2]]))
-                moved_errors.append(np.hypot(*(calib.uvd_to_rect(moved) - true_centre)[0, [0, 2]]))
+    paths = sorted((synthetic_shards / "val").glob("*.parquet"))
+    for calib, objects, disparity, n, _ in _unoccluded_cars(paths):
+        box = slice(n, n + 1)
+        true_centre = box_centers(objects.dimensions[box], objects.location[box])
+        moved = calib.project_rect_to_uvd(true_centre + [0.6, 0.0, 0.0])
+        turned = objects.rotation_y[box] + np.pi / 2
+        detections = Detections(moved, objects.dimensions[box], turned, np.ones(1))
+        fitted = with_fitted_footprint(detections, disparity, calib)
+        yaw_error = wrap_angle(fitted.rotation_y - objects.rotation_y[box])
+        yaw_errors.append(abs(wrap_angle(2 * yaw_error[0])) / 2)  # a pi turn is the same
+        centre = calib.uvd_to_rect(fitted.center_uvd)
+        centre_errors.append(np.hypot(*(centre - true_centre)[0, [0, 2]]))
+        moved_errors.append(np.hypot(*(calib.uvd_to_rect(moved) - true_centre)[0, [0, 2]]))
     assert len(yaw_errors) >= 3, "the synthetic val frames hold unoccluded cars"
     assert np.median(yaw_errors) < 0.1, yaw_errors
     assert np.mean(np.array(yaw_errors) < 0.3) >= 0.75, yaw_errors
