@@ -6,7 +6,9 @@ For every frame of the chosen shards, in OUT:
   rotation_y score` (truncated and occluded -1), from the header's (u, v, d) centre, size and yaw
   (where NetworkConfig.depth_from_disparity is set, the centre's d from the estimated disparity
   inside the box: model.object_depth) decoded into rect coordinates with the frame's own P2/P3,
-  above the score threshold and after bird's-eye-view NMS (model.postprocess) (location at the
+  above the score threshold and after bird's-eye-view NMS (model.postprocess); where
+  NetworkConfig.footprint_from_disparity is set, the survivors' yaw and ground position then
+  fitted to the estimated disparity (model.footprint_fit) and NMS again (location at the
   bottom-face centre,
   2D box from the projected corners clipped to the image, alpha = rotation_y - atan2(x, z));
 - gt_label_2/<frame>.txt and gt_disparity/<frame>.png: the shards' labels and LiDAR disparity, and
