@@ -57,7 +57,6 @@ class FootprintFit:
 
     rotation_y: float  # rad, in [0, pi)
     centre_xz: np.ndarray  # (2,) rect m, the footprint's centre (x, z)
-    cost: float  # mean truncated disparity error, px (module docstring)
 
 
 def turned_box_range(
@@ -198,7 +197,7 @@ def fit_footprint(
     c, s = cos[k, 0], sin[k, 0]
     a, b = centre_along[k, o], centre_across[k, o]
     centre = np.array([c * a + s * b, c * b - s * a])  # rotate_y back to rect
-    return FootprintFit(float(yaws[k]), centre, float(cost[k, o]))
+    return FootprintFit(float(yaws[k]), centre)
 
 
 def fit_box(

@@ -45,14 +45,19 @@ def greedy_nms(overlap: np.ndarray, threshold: float) -> np.ndarray:
     return np.asarray(kept, dtype=np.int64)
 
 
-def select_detections(
-    labels: ObjectLabels, scores: np.ndarray, network: NetworkConfig
-) -> tuple[ObjectLabels, np.ndarray]:
-    """Result objects (N) and their scores (N,) -> those scoring at least
+def selected_rows(labels: ObjectLabels, scores: np.ndarray, network: NetworkConfig) -> np.ndarray:
+    """Result objects (N) and their scores (N,) -> (M,) int64 rows of those scoring at least
     network.detection_min_score that survive BEV NMS at network.detection_nms_iou, best first."""
     scores = np.asarray(scores, dtype=np.float64)
     order = np.argsort(-scores, kind="stable")
     order = order[scores[order] >= network.detection_min_score]
     boxes = boxes_from_labels(labels_subset(labels, order))
-    kept = order[greedy_nms(bev_iou(boxes, boxes), network.detection_nms_iou)]
-    return labels_subset(labels, kept), scores[kept]
+    return order[greedy_nms(bev_iou(boxes, boxes), network.detection_nms_iou)]
+
+
+def select_detections(
+    labels: ObjectLabels, scores: np.ndarray, network: NetworkConfig
+) -> tuple[ObjectLabels, np.ndarray]:
+    """Result objects (N) and their scores (N,) -> the selected_rows' objects and scores."""
+    kept = selected_rows(labels, scores, network)
+    return labels_subset(labels, kept), np.asarray(scores, dtype=np.float64)[kept]

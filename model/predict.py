@@ -38,7 +38,7 @@ from model.data import check_shards, shard_files
 from model.footprint_fit import fit_box
 from model.network import INPUT_MULTIPLE, StereoObjectMatchingNet
 from model.object_depth import centre_disparity, inner_boxes, surface_disparity
-from model.postprocess import select_detections
+from model.postprocess import select_detections, selected_rows
 from model.rows import read_frames
 from model.samples import make_sample
 from pipeline.geometry.boxes3d import (
@@ -84,17 +84,25 @@ def _rows(detections: Detections, rows: np.ndarray) -> Detections:
     return Detections(*(getattr(detections, f.name)[rows] for f in dataclasses.fields(Detections)))
 
 
+def _result_rows(
+    detections: Detections, calib: Calibration
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Detections -> the rows (M,) int64 that become result objects (score >= MIN_SCORE, d > 0,
+    every corner in front of the camera), their locations (M, 3) and corners (M, 8, 3) rect m."""
+    keep = (detections.score >= MIN_SCORE) & (detections.center_uvd[:, 2] > 0)
+    rows = np.flatnonzero(keep)
+    location, corners = detection_corners(_rows(detections, rows), calib)
+    in_front = corners[..., 2].min(axis=1) > 0
+    return rows[in_front], location[in_front], corners[in_front]
+
+
 def result_labels(
     detections: Detections, calib: Calibration, width: int, height: int, object_type: str
 ) -> tuple[ObjectLabels, np.ndarray]:
-    """Detections -> KITTI result objects and their scores (M,): location, 2D box clipped to
-    the image and alpha, from P2; detections below MIN_SCORE or behind the camera dropped."""
-    keep = (detections.score >= MIN_SCORE) & (detections.center_uvd[:, 2] > 0)
-    kept = _rows(detections, np.flatnonzero(keep))
-    location, corners = detection_corners(kept, calib)
-    in_front = corners[..., 2].min(axis=1) > 0
-    corners, location = corners[in_front], location[in_front]
-    size, yaw = kept.size[in_front], kept.rotation_y[in_front]
+    """Detections -> KITTI result objects and their scores (M,) of their _result_rows: location,
+    2D box clipped to the image and alpha, from P2."""
+    rows, location, corners = _result_rows(detections, calib)
+    size, yaw = detections.size[rows], detections.rotation_y[rows]
     bbox = clip_boxes_2d(projected_boxes_2d(calib, corners), width, height)
     count = len(location)
     labels = ObjectLabels(
@@ -107,19 +115,7 @@ def result_labels(
         location=location,
         rotation_y=yaw,
     )
-    return labels, kept.score[in_front]
-
-
-def _boxes_in_image(
-    detections: Detections, calib: Calibration, width: int, height: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Detections -> the rows (M,) int64 wholly in front of the camera, their locations (M, 3)
-    rect m and their projected 2D boxes (M, 4) px clipped to the image."""
-    rows = np.flatnonzero(detections.center_uvd[:, 2] > 0)
-    location, corners = detection_corners(_rows(detections, rows), calib)
-    in_front = corners[..., 2].min(axis=1) > 0
-    boxes = clip_boxes_2d(projected_boxes_2d(calib, corners[in_front]), width, height)
-    return rows[in_front], location[in_front], boxes
+    return labels, detections.score[rows]
 
 
 def with_surface_depth(
@@ -132,7 +128,8 @@ def with_surface_depth(
     the centre disparity of model.object_depth wherever their 2D box (in front of the camera)
     shows one; the others unchanged."""
     height, width = disparity.shape
-    rows, _, boxes = _boxes_in_image(detections, calib, width, height)
+    rows, _, corners = _result_rows(detections, calib)
+    boxes = clip_boxes_2d(projected_boxes_2d(calib, corners), width, height)
     ranges = inner_boxes(boxes, network.surface_inner_fraction, width, height)
     surface = surface_disparity(disparity, ranges)
     size, yaw = detections.size[rows], detections.rotation_y[rows]
@@ -150,8 +147,7 @@ def with_fitted_footprint(
     the yaw and ground position of model.footprint_fit wherever their pixels show enough of
     the car; size, height and the others unchanged. Of the two yaws of one footprint (pi
     apart) the one nearer the header's is kept, since the points cannot tell front from back."""
-    height, width = disparity.shape
-    rows, locations, _ = _boxes_in_image(detections, calib, width, height)
+    rows, locations, _ = _result_rows(detections, calib)
     center_uvd = detections.center_uvd.copy()
     rotation_y = detections.rotation_y.copy()
     for row, location in zip(rows, locations, strict=True):
@@ -164,20 +160,6 @@ def with_fitted_footprint(
         moved = np.array([[fit.centre_xz[0], location[1], fit.centre_xz[1]]])
         center_uvd[row] = calib.project_rect_to_uvd(box_centers(size[None], moved))[0]
     return dataclasses.replace(detections, center_uvd=center_uvd, rotation_y=rotation_y)
-
-
-def detections_of_labels(
-    labels: ObjectLabels, scores: np.ndarray, calib: Calibration
-) -> Detections:
-    """Result objects in front of the camera and their scores (N,) -> Detections (the inverse of
-    result_labels but for the 2D box and alpha, which result_labels derives)."""
-    centres = box_centers(labels.dimensions, labels.location)
-    return Detections(
-        calib.project_rect_to_uvd(centres).reshape(-1, 3),
-        np.asarray(labels.dimensions, dtype=np.float64).reshape(-1, 3),
-        np.asarray(labels.rotation_y, dtype=np.float64),
-        np.asarray(scores, dtype=np.float64),
-    )
 
 
 def frame_results(
@@ -196,13 +178,11 @@ def frame_results(
         detections = with_surface_depth(detections, disparity, calib, network)
     height, width = disparity.shape
     labels, scores = result_labels(detections, calib, width, height, object_type)
-    labels, scores = select_detections(labels, scores, network)
     if network.footprint_from_disparity:
-        survivors = detections_of_labels(labels, scores, calib)
-        fitted = with_fitted_footprint(survivors, disparity, calib)
+        survivors = _result_rows(detections, calib)[0][selected_rows(labels, scores, network)]
+        fitted = with_fitted_footprint(_rows(detections, survivors), disparity, calib)
         labels, scores = result_labels(fitted, calib, width, height, object_type)
-        labels, scores = select_detections(labels, scores, network)
-    return labels, scores
+    return select_detections(labels, scores, network)
 
 
 def _padded(size: int) -> int:
