@@ -30,7 +30,6 @@ from pipeline.io.manifest import (
     QuarantineRecord,
     ShardEntry,
     entry_is_current,
-    file_sha256,
 )
 from pipeline.io.manifest import inputs_hash as compute_inputs_hash
 from pipeline.io.rows import frame_row
@@ -209,7 +208,7 @@ def _build_shard(
         rows=writer.rows_written,
         objects=objects,
         bytes=path.stat().st_size,
-        sha256=file_sha256(path),
+        xxh3_128=writer.digest or "",  # set whenever the block ends without an error
         config_hash=config_hash,
         inputs_hash=inputs,
         quarantined=tuple(quarantined),

@@ -16,6 +16,7 @@ from pipeline.config import PipelineConfig, ShardConfig
 from pipeline.engine import RunOptions, run_pipeline
 from pipeline.io.kitti import discover_frames
 from pipeline.io.manifest import MANIFEST_NAME, QUARANTINE_NAME, SUCCESS_NAME, RunLock
+from pipeline.io.shards import file_digest
 from pipeline.testdata import make_stereo_dataset
 from tests.conftest import PROJECT_ROOT, cropped_png
 
@@ -65,9 +66,13 @@ def test_rerun_skips_current_and_rebuilds_damaged_shards(dataset: Path, tmp_path
     out = tmp_path / "out"
     _run(dataset, out, workers=1)
     first = _outputs(out)
+    shards = out / "shards" / "training"
+    manifest = json.loads((out / "shards" / MANIFEST_NAME).read_text())
+    # The digest taken while writing is the one of the file on disk.
+    for entry in manifest["shards"]:
+        assert entry["xxh3_128"] == file_digest(out / "shards" / entry["path"])
     again = _run(dataset, out, workers=1)
     assert (again.shards_built, again.shards_skipped, again.frames_skipped) == (0, 4, 7)
-    shards = out / "shards" / "training"
     (shards / "training-00001.parquet").unlink()
     data = (shards / "training-00002.parquet").read_bytes()
     (shards / "training-00002.parquet").write_bytes(data[: len(data) // 2])  # truncated
@@ -86,6 +91,12 @@ def test_rerun_skips_current_and_rebuilds_damaged_shards(dataset: Path, tmp_path
         RunOptions(workers=1, progress=False),
     )
     assert stale.shards_built == 4  # another configuration hash: every shard is stale
+    _run(dataset, out, workers=1)
+    manifest = json.loads((out / "shards" / MANIFEST_NAME).read_text())
+    manifest["manifest_version"] = 1  # the sha256 manifests of earlier versions are not trusted
+    (out / "shards" / MANIFEST_NAME).write_text(json.dumps(manifest))
+    assert _run(dataset, out, workers=1).shards_built == 4
+    assert _outputs(out) == first
 
 
 def test_killed_run_then_rerun_matches_clean_run(

@@ -1,7 +1,7 @@
 """The run's bookkeeping in OUT: the shard manifest, the quarantine list, _SUCCESS and the lock.
 
-- OUT/shards/_manifest.json: every shard's frames, rows, bytes, sha256, and the hashes of the
-  configuration and of the input files that made it. Rewritten atomically after each shard, in
+- OUT/shards/_manifest.json: every shard's frames, rows, bytes, content digest, and the hashes of
+  the configuration and of the input files that made it. Rewritten atomically after each shard, in
   sorted order and without timestamps, so the same inputs always give the same manifest.
 - OUT/quarantine.jsonl: one JSON line a refused frame (frame id, source, file at fault, reason):
   bad data, an InputError.
@@ -18,7 +18,6 @@
 from __future__ import annotations
 
 import fcntl
-import hashlib
 import json
 import os
 from collections.abc import Iterable
@@ -27,7 +26,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from pipeline.io.kitti import FrameRef
-from pipeline.io.shards import TEMPORARY_PREFIX, atomic_write_bytes
+from pipeline.io.shards import TEMPORARY_PREFIX, atomic_write_bytes, file_digest, new_digest
 
 MANIFEST_NAME = "_manifest.json"
 SUCCESS_NAME = "_SUCCESS"
@@ -35,8 +34,9 @@ QUARANTINE_NAME = "quarantine.jsonl"
 ERRORS_NAME = "errors.jsonl"
 SELECTION_NAME = "_selection.json"
 LOCK_NAME = ".lock"
-MANIFEST_VERSION = 1
-_HASH_CHUNK = 1 << 20
+#: 2: content digests are xxh3_128 (were sha256); a manifest of another version is not read, so
+#: its shards are rebuilt rather than trusted.
+MANIFEST_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -73,7 +73,7 @@ class ShardEntry:
     rows: int
     objects: int
     bytes: int
-    sha256: str
+    xxh3_128: str  # the shard file's content digest, hex (pipeline.io.shards.file_digest)
     config_hash: str
     inputs_hash: str
     quarantined: tuple[QuarantineRecord, ...]
@@ -95,38 +95,32 @@ class ShardEntry:
         return data
 
 
-def file_sha256(path: Path) -> str:
-    """sha256 hex of a file's bytes, read in chunks."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        while chunk := handle.read(_HASH_CHUNK):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
 def inputs_hash(frames: Iterable[FrameRef]) -> str:
-    """sha256 hex over the relative names and contents of every input file of these frames.
+    """xxh3_128 hex over the relative names and contents of every input file of these frames.
 
     Contents, not timestamps: a copied or moved dataset keeps its shards valid.
     """
-    digest = hashlib.sha256()
+    digest = new_digest()
     for ref in frames:
         for name, path in ref.input_files():  # every layout names its own files
             digest.update(f"{name}\0".encode())
             if path.is_file():
-                digest.update(file_sha256(path).encode())
+                digest.update(file_digest(path).encode())
             else:
                 digest.update(b"missing")
     return digest.hexdigest()
 
 
 def read_manifest(shards_dir: Path) -> dict[str, ShardEntry]:
-    """The manifest's entries by shard path; empty when there is none or it is unreadable."""
+    """The manifest's entries by shard path; empty when there is none, it is unreadable or of
+    another MANIFEST_VERSION."""
     path = shards_dir / MANIFEST_NAME
     try:
         data = json.loads(path.read_text())
+        if data.get("manifest_version") != MANIFEST_VERSION:
+            return {}
         return {e["path"]: ShardEntry.from_json(e) for e in data["shards"]}
-    except (FileNotFoundError, json.JSONDecodeError, KeyError, TypeError):
+    except (FileNotFoundError, json.JSONDecodeError, KeyError, TypeError, AttributeError):
         return {}
 
 
@@ -170,7 +164,7 @@ def entry_is_current(shards_dir: Path, entry: ShardEntry | None, config_hash: st
     path = shards_dir / entry.path
     if not path.is_file() or path.stat().st_size != entry.bytes:
         return False
-    return file_sha256(path) == entry.sha256
+    return file_digest(path) == entry.xxh3_128
 
 
 def remove_temporaries(shards_dir: Path) -> int:

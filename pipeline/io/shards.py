@@ -10,6 +10,10 @@ A file that OUT cannot take (its device is full, it is read-only, writing is not
 raises OutputError naming the file and what is wrong, and leaves no temporary behind. When the
 device fills in the middle of a shard, the writer goes on measuring without storing, so the error
 says how large the whole shard is.
+
+Content digests (of shards and of input files) are xxh3_128 (`xxhash`): they detect changed or
+damaged files, which a 128-bit non-cryptographic hash does at 17 GB/s where sha256 ran at 1.6
+GB/s (3.4 ms of a real frame's 30). The shard's is taken from the bytes as they are written.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from typing import Any
 
 import pyarrow as pa
 import pyarrow.parquet as pq
+import xxhash
 
 from pipeline import __version__
 from pipeline.config import PipelineConfig
@@ -42,6 +47,7 @@ OUTPUT_PROBLEMS = {
 #: The errors above that mean "full": the writer then measures the rest of the file.
 _FULL = (errno.ENOSPC, errno.EDQUOT)
 _SIZE_UNITS = ((1e9, "GB"), (1e6, "MB"), (1e3, "kB"))
+_DIGEST_CHUNK = 1 << 20
 
 
 class OutputError(Exception):
@@ -123,6 +129,20 @@ def read_shard_metadata(path: str | Path) -> dict[str, Any]:
     return json.loads(metadata[METADATA_KEY])
 
 
+def new_digest() -> xxhash.xxh3_128:
+    """An empty content digest (xxh3_128; `.update(bytes)`, `.hexdigest()`)."""
+    return xxhash.xxh3_128()
+
+
+def file_digest(path: Path) -> str:
+    """The content digest of a file's bytes, hex (32 digits), read in chunks."""
+    digest = new_digest()
+    with open(path, "rb") as handle:
+        while chunk := handle.read(_DIGEST_CHUNK):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
 def fsync_directory(path: Path) -> None:
     """Make a rename inside `path` durable."""
     fd = os.open(path, os.O_RDONLY)
@@ -161,11 +181,13 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 class _MeasuringFile:
     """The binary file pyarrow writes a shard to: every byte goes to `path` until the device is
     full (ENOSPC, EDQUOT); from then on bytes are only counted, so the finished writer knows the
-    size the whole shard needed. Other errors propagate."""
+    size the whole shard needed. Other errors propagate. `digest` is the content digest of every
+    byte written (file_digest of the finished file)."""
 
     def __init__(self, path: Path) -> None:
         self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
         self.size = 0  # bytes written to this file, stored or not
+        self.digest = new_digest()
         self.full = False
         self.closed = False
 
@@ -174,6 +196,7 @@ class _MeasuringFile:
         view = memoryview(data).cast("B")
         length = len(view)
         self.size += length
+        self.digest.update(view)
         while view and not self.full:
             with self._full_device_noted():
                 view = view[os.write(self._fd, view) :]
@@ -220,6 +243,7 @@ class ShardWriter:
     def __init__(self, path: Path, config: PipelineConfig) -> None:
         self.path = path
         self.rows_written = 0
+        self.digest: str | None = None  # the finished file's file_digest, set on leaving the block
         self._schema = frame_schema(config)
         self._row_group_frames = config.shards.row_group_frames
         self._buffer: list[dict[str, Any]] = []
@@ -273,6 +297,7 @@ class ShardWriter:
                 if not self._file.full:
                     os.replace(self._tmp, self.path)
                     fsync_directory(self.path.parent)
+                    self.digest = self._file.digest.hexdigest()
             else:
                 self._close_quietly()
         except OSError as error:
