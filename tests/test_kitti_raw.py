@@ -106,7 +106,7 @@ def test_lidar_disparity_identical_to_object_calibration(
     assert np.count_nonzero(disparity) == 16293
     raw_row, object_row = process_frame(raw, config), process_frame(obj, config)
     for key in ("disparity_png", "anchor_grid", "P2", "P3", "R0_rect", "Tr_velo_to_cam"):
-        assert raw_row[key] == object_row[key], key
+        np.testing.assert_array_equal(raw_row[key], object_row[key], err_msg=key)
 
 
 def test_bad_raw_files_are_named(raw_root: Path) -> None:

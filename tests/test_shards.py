@@ -8,16 +8,18 @@ from pathlib import Path
 
 import duckdb
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
 from pipeline.cli import main
 from pipeline.config import PipelineConfig, ShardConfig
 from pipeline.engine import RunOptions, run_pipeline
-from pipeline.io.kitti import discover_frames
+from pipeline.io.kitti import discover_frames, read_frame
 from pipeline.io.labels import read_labels
 from pipeline.io.manifest import QUARANTINE_NAME
-from pipeline.io.shards import read_shard_metadata
+from pipeline.io.shards import column_array, read_shard_metadata
+from pipeline.runner import process_frame
 from schemas.frames import (
     DESCRIPTION_KEY,
     FRAME_COLUMNS,
@@ -164,3 +166,37 @@ def test_split_lists_choose_frames(kitti_object: Path, tmp_path: Path) -> None:
     ]  # fmt: skip
     meta = read_shard_metadata(out / "shards" / "val" / "val-00000.parquet")
     assert json.dumps(meta["config"]).count("allow_missing_right") == 1
+
+
+def _parquet_bytes(array: pa.Array) -> bytes:
+    sink = pa.BufferOutputStream()
+    pq.write_table(pa.table({"column": array}), sink)
+    return sink.getvalue().to_pybytes()
+
+
+def test_column_arrays_equal_arrow_conversion_of_python_lists(synthetic_kitti: Path) -> None:
+    """The writer's column-wise conversion of numpy arrays builds exactly the arrays Arrow makes
+    of the same rows as Python lists (floats cast alike, empty lists, fixed-size items), and an
+    integer that does not fit the column raises rather than wrapping."""
+    config = PipelineConfig()
+    rows = [
+        process_frame(read_frame(ref, config.allow_missing_right, config.decode_images), config)
+        for ref in discover_frames(synthetic_kitti)
+    ]
+    schema = frame_schema()
+    as_lists = [
+        {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in r.items()} for r in rows
+    ]
+    arrays = [k for k, v in rows[0].items() if isinstance(v, np.ndarray)]
+    assert {"anchor_pos_index", "anchor_pos_box", "anchor_ignore_index"} <= set(arrays)
+    for name in schema.names:
+        field = schema.field(name)
+        expected = pa.array([r.get(name) for r in as_lists], type=field.type)
+        got = column_array([r.get(name) for r in rows], field.type)
+        assert _parquet_bytes(got) == _parquet_bytes(expected), name  # equals() fails on NaN
+    empty = [np.zeros((0, 6), np.float64), np.arange(12.0).reshape(2, 6) / 3]
+    box_type = schema.field("anchor_pos_box").type
+    expected = pa.array([e.tolist() for e in empty], type=box_type)
+    assert column_array(empty, box_type).equals(expected)
+    with pytest.raises(pa.ArrowInvalid):
+        column_array([np.array([2**40])], pa.list_(pa.int32()))

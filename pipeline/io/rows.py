@@ -18,7 +18,8 @@ IN_MEMORY_PREFIX = "_"
 
 
 def _plain(value: Any) -> Any:
-    """numpy scalars and arrays -> Python values pyarrow converts without guessing."""
+    """numpy scalars and arrays -> Python values pyarrow converts without guessing (an object's
+    fields: a few values each)."""
     if isinstance(value, np.ndarray):
         return value.tolist()
     if isinstance(value, np.generic):
@@ -45,7 +46,8 @@ def label_objects(frame: Frame) -> list[dict[str, Any]]:
 
 
 def frame_row(frame: Frame, outputs: Mapping[str, Any]) -> dict[str, Any]:
-    """Frame + stage outputs -> a dict of shard columns (in-memory values left out)."""
+    """Frame + stage outputs -> a dict of shard columns (in-memory values left out); a stage's
+    numpy arrays stay arrays (pipeline.io.shards.column_array), everything else is plain Python."""
     calib = frame.calib
     row: dict[str, Any] = {
         "frame_id": frame.frame_id,
@@ -81,6 +83,8 @@ def frame_row(frame: Frame, outputs: Mapping[str, Any]) -> dict[str, Any]:
                 raise ValueError(f"stage output {key} has {len(value)} rows for {len(objects)}")
             for obj, item in zip(objects, value, strict=True):
                 obj[name] = _plain(item)
+        elif isinstance(value, np.ndarray):
+            row[key] = value  # the shard writer converts whole columns of arrays at once
         else:
             row[key] = _plain(value)
     row["objects"] = objects

@@ -26,6 +26,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import xxhash
@@ -141,6 +142,33 @@ def file_digest(path: Path) -> str:
         while chunk := handle.read(_DIGEST_CHUNK):
             digest.update(chunk)
     return digest.hexdigest()
+
+
+def column_array(values: Sequence[Any], type: pa.DataType) -> pa.Array:
+    """One column's values, a row each -> its Arrow array of `type`.
+
+    A list column of numbers whose values are all numpy arrays ((n,) for list<x>, (n, k) for
+    list<fixed_size_list<x, k>>) is built from one concatenated buffer and offsets: the array
+    pa.array makes of Python lists, without a Python object an element (the 3D-RPN targets hold
+    thousands of indices a frame). Floats are cast by numpy (round to nearest, as Arrow casts a
+    Python float), integers by Arrow (an overflow raises). Anything else goes through pa.array.
+    """
+    item = type.value_type if pa.types.is_list(type) else None
+    fixed = item is not None and pa.types.is_fixed_size_list(item)
+    scalar = item.value_type if fixed else item
+    numeric = scalar is not None and (pa.types.is_integer(scalar) or pa.types.is_floating(scalar))
+    if not (numeric and values and all(isinstance(v, np.ndarray) for v in values)):
+        return pa.array(values, type=type)
+    width = item.list_size if fixed else 1
+    flat = np.concatenate([np.reshape(v, -1) for v in values])
+    if pa.types.is_floating(scalar):
+        flat = flat.astype(scalar.to_pandas_dtype(), copy=False)
+    lengths = np.array([v.size // width for v in values], dtype=np.int64)
+    offsets = pa.array(np.concatenate([[0], np.cumsum(lengths)]), type=pa.int32())
+    children = pa.array(flat, type=scalar)
+    if fixed:
+        children = pa.FixedSizeListArray.from_arrays(children, type=item)
+    return pa.ListArray.from_arrays(offsets, children, type=type)
 
 
 def fsync_directory(path: Path) -> None:
@@ -282,7 +310,11 @@ class ShardWriter:
 
     def _flush(self) -> None:
         if self._buffer:
-            table = pa.Table.from_pylist(self._buffer, schema=self._schema)
+            columns = [
+                column_array([row.get(name) for row in self._buffer], field.type)
+                for name, field in zip(self._schema.names, self._schema, strict=True)
+            ]
+            table = pa.Table.from_arrays(columns, schema=self._schema)
             self._writer.write_table(table, row_group_size=self._row_group_frames)
             self.rows_written += len(self._buffer)
             self._buffer = []
@@ -290,8 +322,13 @@ class ShardWriter:
     def __exit__(self, exc_type: object, *exc: object) -> None:
         try:
             if exc_type is None:
-                self._flush()
-                self._writer.close()
+                try:
+                    self._flush()
+                    self._writer.close()
+                except BaseException:
+                    # A writer left open would write to the closed file when collected.
+                    self._close_quietly()
+                    raise
                 self._file.fsync()
                 self._file.close()
                 if not self._file.full:
