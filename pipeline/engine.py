@@ -44,7 +44,7 @@ from pipeline.io.manifest import (
     write_manifest,
     write_quarantine,
 )
-from pipeline.io.shards import OutputError, output_problem
+from pipeline.io.shards import OutputError, load_arrow_conversion, output_problem
 from pipeline.runner import SHARDS_FOLDER, ShardOutcome, build_shard_task, plan_shards
 from schemas.frames import SCHEMA_VERSION
 
@@ -115,6 +115,7 @@ def _serial(tasks, previous, config, out_dir, options, bar) -> Iterator[ShardOut
 
 
 def _process_pool(tasks, previous, config, out_dir, options, bar) -> Iterator[ShardOutcome]:
+    load_arrow_conversion()  # once here rather than once in every forked worker
     with ProcessPoolExecutor(max_workers=options.worker_count) as pool:
         futures = {
             pool.submit(

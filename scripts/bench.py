@@ -94,22 +94,27 @@ def _stage_times(data: Path, config: PipelineConfig) -> dict[str, float]:
 
 
 def end_to_end(data: Path, workers: int) -> dict[str, float]:
-    """Frames per second of a whole run (all stages, shard writing) with this many workers.
+    """Frames per second of a whole run (all stages, shard writing) with this many workers, warm:
+    after a first run of the same frames in this process, whose own rate is `cold_frames_per_second`
+    (it pays each process's one-time costs: pyarrow's first array imports pandas, the 3D-RPN's
+    search tables of each calibration; a dataset's thousands of frames a worker amortise them).
 
     Shards of BENCH_FRAMES_PER_SHARD frames, so that a small set still has a few shards a core.
     """
+    refs = discover_frames(data)
+    options = RunOptions(workers=workers, force=True, progress=False)
+    config = PipelineConfig(shards=ShardConfig(frames_per_shard=BENCH_FRAMES_PER_SHARD))
     with tempfile.TemporaryDirectory() as tmp:
-        refs = discover_frames(data)
-        options = RunOptions(workers=workers, force=True, progress=False)
-        config = PipelineConfig(shards=ShardConfig(frames_per_shard=BENCH_FRAMES_PER_SHARD))
+        cold = run_pipeline(refs, Path(tmp), config, options)
         summary = run_pipeline(refs, Path(tmp), config, options)
-        return {
-            "frames": summary.frames_done,
-            "seconds": summary.seconds,
-            "frames_per_second": summary.frames_done / summary.seconds,
-            "shard_bytes_per_frame": summary.bytes / summary.frames_done,
-            "input_bytes_per_frame": input_bytes(refs) / len(refs),
-        }
+    return {
+        "frames": summary.frames_done,
+        "seconds": summary.seconds,
+        "frames_per_second": summary.frames_done / summary.seconds,
+        "cold_frames_per_second": cold.frames_done / cold.seconds,
+        "shard_bytes_per_frame": summary.bytes / summary.frames_done,
+        "input_bytes_per_frame": input_bytes(refs) / len(refs),
+    }
 
 
 def input_bytes(refs: list[FrameRef]) -> int:
@@ -267,7 +272,10 @@ def print_table(report: dict) -> None:
             unit = "B" if stage.endswith("bytes_per_frame") else "ms"
             print(f"  {stage:<24}{value:>12.1f} {unit}")
         one, every = result["one_worker"], result["all_cores"]
-        print(f"  end to end, 1 worker    {one['frames_per_second']:>9.1f} frames/s")
+        print(
+            f"  end to end, 1 worker    {one['frames_per_second']:>9.1f} frames/s "
+            f"(first run in the process: {one['cold_frames_per_second']:.1f})"
+        )
         print(f"  end to end, all cores   {every['frames_per_second']:>9.1f} frames/s "
               f"({result['all_cores_speedup']:.2f}x)")  # fmt: skip
     print("\npeak memory (one worker):")

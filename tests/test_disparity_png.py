@@ -10,9 +10,12 @@ import pytest
 from pipeline.io.png import (
     MAX_STORABLE_DISPARITY,
     MIN_STORABLE_DISPARITY,
+    check_png_chunks,
     decode_disparity_png,
     disparity_to_png_values,
     encode_disparity_png,
+    encode_uint16_png,
+    png_size,
     png_values_to_disparity,
     storable_disparity,
 )
@@ -62,3 +65,19 @@ def test_png_bytes_are_kitti_uint16() -> None:
 def test_encoder_refuses_what_it_cannot_store(bad: float) -> None:
     with pytest.raises(ValueError, match="cannot be stored"):
         encode_disparity_png(np.array([[1.0, bad]]))
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (3, 7), (375, 1242)])
+def test_our_uint16_png_writer_decodes_exactly_with_libpng(shape: tuple[int, int]) -> None:
+    """The hand-assembled PNG (ISA-L deflate) is a valid 16-bit grey PNG: libpng (through OpenCV)
+    and our chunk check read back every value, the full uint16 range included."""
+    rng = np.random.default_rng(7)
+    values = rng.integers(0, 65536, shape, dtype=np.uint16)
+    values[rng.random(shape) < 0.9] = 0
+    values.flat[0] = 65535
+    data = encode_uint16_png(values)
+    check_png_chunks(data, "written")
+    assert png_size(data, "written") == (shape[1], shape[0])
+    np.testing.assert_array_equal(cv2.imdecode(np.frombuffer(data, np.uint8), -1), values)
+    with pytest.raises(ValueError, match="uint16"):
+        encode_uint16_png(values.astype(np.int32))

@@ -5,6 +5,11 @@ largest storable disparity is 65535 / 256 = 255.996 px and the smallest 0.5 / 25
 value rounds to "no measurement"). This module is the one owner of that codec: values
 (disparity_to_png_values, png_values_to_disparity) and bytes (encode_disparity_png,
 decode_disparity_png); the LiDAR stage and the synthetic renderer both use it.
+
+uint16 maps are written here rather than by OpenCV: a grey 16-bit PNG is three chunks around one
+zlib stream, and ISA-L's deflate (`isal`) at level 1 compresses a sparse KITTI map in 0.5 ms where
+OpenCV's fastest setting (zlib level 1, run-length, no row filter) took 3.0 ms, for 11 % more
+bytes (58.5 against 52.7 kB). Decoding stays with OpenCV (libpng), which checks what we write.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from isal import isal_zlib
 
 from pipeline.io.errors import InputError
 
@@ -25,13 +31,14 @@ DISPARITY_SCALE = 256.0
 MAX_STORABLE_DISPARITY = np.iinfo(np.uint16).max / DISPARITY_SCALE
 #: The smallest disparity a uint16 PNG keeps distinct from "no measurement", px.
 MIN_STORABLE_DISPARITY = 0.5 / DISPARITY_SCALE
-#: Sparse disparity maps: no row filter, run-length zlib at level 1 is as small as the default
-#: settings and three times faster.
-_FAST_COMPRESSION = [
-    cv2.IMWRITE_PNG_COMPRESSION, 1,
-    cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE,
-    cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
-]  # fmt: skip
+#: ISA-L deflate level of uint16 maps: 1 is as small as 2 and 8x faster than 3 (0 is 23 % larger).
+_ISAL_LEVEL = 1
+#: IHDR of a grey 16-bit image after width and height: bit depth, colour type 0 (grey),
+#: compression 0 (deflate), filter method 0, no interlace.
+_GREY16_IHDR_TAIL = bytes([16, 0, 0, 0, 0])
+#: Each scanline's filter type byte: 0, no filter (filters cost time and gain little on sparse
+#: maps).
+_NO_FILTER = 0
 _IHDR_END = 24  # signature (8) + chunk length (4) + "IHDR" (4) + width (4) + height (4)
 _CHUNK_OVERHEAD = 12  # length (4) + type (4) + CRC (4)
 
@@ -120,10 +127,21 @@ def encode_uint16_png(values: np.ndarray) -> bytes:
     """values (H, W) uint16 -> grey 16-bit PNG bytes."""
     if values.dtype != np.uint16 or values.ndim != 2:
         raise ValueError(f"expected an (H, W) uint16 array, got {values.dtype} {values.shape}")
-    ok, encoded = cv2.imencode(".png", values, _FAST_COMPRESSION)
-    if not ok:
-        raise RuntimeError("OpenCV failed to encode a 16-bit PNG")
-    return encoded.tobytes()
+    height, width = values.shape
+    scanlines = np.empty((height, 1 + 2 * width), dtype=np.uint8)
+    scanlines[:, 0] = _NO_FILTER
+    scanlines[:, 1:] = values.astype(">u2").view(np.uint8).reshape(height, 2 * width)
+    header = struct.pack(">II", width, height) + _GREY16_IHDR_TAIL
+    image_data = isal_zlib.compress(scanlines.tobytes(), _ISAL_LEVEL)
+    return b"".join(
+        [PNG_SIGNATURE, _chunk(b"IHDR", header), _chunk(b"IDAT", image_data), _chunk(b"IEND", b"")]
+    )
+
+
+def _chunk(kind: bytes, body: bytes) -> bytes:
+    """One PNG chunk: length, type, body, CRC-32 of type and body."""
+    crc = zlib.crc32(body, zlib.crc32(kind))
+    return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", crc)
 
 
 def decode_disparity_png(data: bytes, path: str | Path = "<disparity png>") -> np.ndarray:

@@ -144,6 +144,12 @@ def file_digest(path: Path) -> str:
     return digest.hexdigest()
 
 
+def load_arrow_conversion() -> None:
+    """Pay pyarrow's one-time cost of a first conversion now (it imports pandas when installed:
+    about 0.5 s), so that workers forked after this call do not each pay it."""
+    pa.array([0])
+
+
 def column_array(values: Sequence[Any], type: pa.DataType) -> pa.Array:
     """One column's values, a row each -> its Arrow array of `type`.
 
