@@ -54,6 +54,10 @@ class NetworkConfig:
     rpn_layers: int = 1  # 3D convolutions of the head, dilations 1, 2, 4, ...
     pre_nms_proposals: int = 4000  # top-scoring anchors decoded per image before NMS
     proposals: int = 100  # K proposals kept per image after 3D NMS
+    # The same two at prediction (the network in eval mode), where they set the RPN's recall;
+    # 0: as in training. In training the proposals are only candidates for the sampled RoIs.
+    test_pre_nms_proposals: int = 0
+    test_proposals: int = 0
     nms_iou: float = 0.7  # (u, v, d) IoU of padded boxes above which NMS drops a proposal
     proposal_min_score: float = 0.0  # anchors scoring below this probability propose nothing
     # Header RoIs in training (model.roi_sampling): proposals plus jittered ground-truth boxes,
@@ -84,8 +88,18 @@ class NetworkConfig:
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"network.{name} must be one of {allowed}")
+        if min(self.test_pre_nms_proposals, self.test_proposals) < 0:
+            raise ValueError("network.test_pre_nms_proposals and test_proposals must be >= 0")
         if self.max_disparity % self.stride:
             raise ValueError("network.max_disparity must be a multiple of network.stride")
+
+    def proposal_counts(self, training: bool) -> tuple[int, int]:
+        """(anchors decoded before NMS, proposals kept) per image: in training, or at prediction
+        (the test_ counts where set)."""
+        if training:
+            return self.pre_nms_proposals, self.proposals
+        return (self.test_pre_nms_proposals or self.pre_nms_proposals,
+                self.test_proposals or self.proposals)  # fmt: skip
 
     @property
     def num_disparities(self) -> int:
@@ -166,6 +180,11 @@ TINY = TrainConfig(
         roi_size=8,
         pre_nms_proposals=2000,
         proposals=64,
+        # Measured on the CPU recipe (README): with 64 proposals the 3D-RPN reaches 0.61 of the
+        # val cars at IoU 0.5, with 512 of 8,000 0.80 (1,000 of 16,000: 0.90), and Car AP40 @0.5
+        # 2D / BEV / 3D goes from 69.2 / 24.7 / 21.5 to 72.1 / 25.7 / 22.3.
+        test_pre_nms_proposals=8000,
+        test_proposals=512,
         # Measured on the CPU recipe (README, "Results on the synthetic set"): on the fixed
         # 8-channel volume the 3D-RPN learns where cars are only with a car-sized view (three
         # layers, dilations 1, 2, 4: 15 voxels) and each voxel's height and depth.

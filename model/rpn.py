@@ -7,8 +7,9 @@ Proposals, per image (Faster R-CNN): the pre_nms_proposals best-scoring anchors 
 least proposal_min_score) among those with a box (k >= 1, with a box),
 decoded with pipeline.geometry.uvd.decode against AnchorGrid.boxes, padded to a d-extent of at
 least the disparity stride (pipeline.geometry.uvd.pad_disparity), greedy axis-aligned 3D NMS at
-nms_iou (pipeline.geometry.uvd.pairwise_iou), the best `proposals` kept. Proposals carry no
-gradient.
+nms_iou (pipeline.geometry.uvd.pairwise_iou), the best `proposals` kept; at prediction the
+test_ counts (NetworkConfig.proposal_counts), as Faster R-CNN keeps other counts at test time.
+Proposals carry no gradient.
 
 The anchor grid of a crop comes from the crop's P2 and P3 alone (pipeline.geometry.anchors), so the
 calibration built here is Calibration.from_projections (placeholders for the other matrices,
@@ -193,11 +194,13 @@ def propose(
     deltas: torch.Tensor,
     grids: list[CropAnchorGrid] | list[AnchorGrid],
     config: NetworkConfig,
+    training: bool = True,
 ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
     """logits (B, T, D, Hs, Ws), deltas (B, T, D, Hs, Ws, 6) -> per image proposals (K, 6)
     float32 padded (u, v, d) px boxes of the crop and their logits (K,), best first (float32 also
     under autocast: bfloat16 would round u to 8 px)."""
     logits, deltas = logits.float(), deltas.float()
+    pre_nms, kept_count = config.proposal_counts(training)
     boxes_out, scores_out = [], []
     for b, grid in enumerate(grids):
         if tuple(logits.shape[1:]) != grid.shape:
@@ -209,7 +212,7 @@ def propose(
         scores = logits[b].clone()
         scores[:, 0] = -math.inf
         scores = scores.reshape(-1)
-        count = min(config.pre_nms_proposals, scores.numel() - grid.shape[2] * grid.shape[3])
+        count = min(pre_nms, scores.numel() - grid.shape[2] * grid.shape[3])
         top_scores, top = scores.topk(count)
         above = top_scores.sigmoid() >= config.proposal_min_score
         top_scores, top = top_scores[above], top[above]
@@ -220,7 +223,7 @@ def propose(
         chosen = torch.cat([chosen[:, :3], chosen[:, 3:].clamp(max=MAX_LOG_DELTA)], dim=1)
         boxes = pad_disparity(decode(chosen, anchors.to(deltas.device)),
                               grid.grid.disparity_stride)  # fmt: skip
-        kept = nms(boxes, config.nms_iou, config.proposals)
+        kept = nms(boxes, config.nms_iou, kept_count)
         boxes_out.append(boxes[kept])
         scores_out.append(top_scores[kept])
     return boxes_out, scores_out

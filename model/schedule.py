@@ -83,11 +83,19 @@ def _paper_schedule() -> tuple[Stage, ...]:
 #: The schedules; "cpu" is the recipe `make train` runs on the synthetic set (README): the
 #: disparity network, then the detector heads on it held fixed (freeze_stereo: a step costs what
 #: the heads cost, and they learn on the features they will be tested on). "joint-only" trains
-#: everything at once, the paper's last stage alone.
+#: everything at once, the paper's last stage alone. The "cpu" rates halve for each stage's
+#: last two epochs (measured, README: 5 + 6 epochs at one rate gave held-out EPE 1.27 px and Car
+#: AP40 @0.5 BEV 12.5; 7 + 8 with the halving 1.17 px and 24.7, in 23.5 min of training here).
 SCHEDULES: dict[str, tuple[Stage, ...]] = {
     "cpu": (
-        Stage("disparity", ("network.detection=none", "epochs=5", "lr_stage=pretrain")),
-        Stage("detector", ("freeze_stereo=true", "epochs=6", "lr_stage=pretrain")),
+        Stage(
+            "disparity",
+            ("network.detection=none", "epochs=7", "lr_decay_epochs=[5]", "lr_stage=pretrain"),
+        ),
+        Stage(
+            "detector",
+            ("freeze_stereo=true", "epochs=8", "lr_decay_epochs=[6]", "lr_stage=pretrain"),
+        ),
     ),
     "joint-only": (Stage("joint", ()),),
     "paper": _paper_schedule(),

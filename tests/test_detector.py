@@ -16,9 +16,12 @@ from model.config import TINY
 from model.network import StereoObjectMatchingNet
 from model.postprocess import greedy_nms, select_detections
 from model.roi_sampling import NEGATIVE_ROI, jittered_boxes, sample_image_rois
+from model.rpn import propose
 from pipeline.config import PipelineConfig, VolumeGridConfig
+from pipeline.geometry.anchors import AnchorGrid
 from pipeline.geometry.object_code import decode_objects, encode_objects
 from pipeline.geometry.uvd import pairwise_iou
+from pipeline.io.calib import read_calibration
 from pipeline.io.labels import ObjectLabels
 
 REFERENCE_HWL = np.array([1.526, 1.629, 3.883])
@@ -150,3 +153,26 @@ def test_init_loads_weights_only_and_refuses_other_grids(tmp_path) -> None:
     wider, _ = small_network(feature_channels=16)
     with pytest.raises(ValueError, match="another network size"):
         init_weights(wider, path, pipeline.to_dict())
+
+
+def test_prediction_keeps_more_proposals_than_training(kitti_object) -> None:
+    """Faster R-CNN's split: training decodes pre_nms_proposals and keeps `proposals` (candidates
+    for the sampled RoIs); prediction uses the test_ counts, which set the RPN's recall."""
+    calib = read_calibration(kitti_object / "training" / "calib" / "000000.txt")
+    config = PipelineConfig()
+    grid = AnchorGrid.for_image(calib, 128, 256, config)
+    generator = torch.Generator().manual_seed(0)
+    logits = torch.randn((1, *grid.shape), generator=generator)
+    deltas = 0.1 * torch.randn((1, *grid.shape, 6), generator=generator)
+    network = TINY.network
+    assert network.proposal_counts(True) == (2000, 64)
+    assert network.proposal_counts(False) == (8000, 512)
+    trained, _ = propose(logits, deltas, [grid], network, training=True)
+    predicted, scores = propose(logits, deltas, [grid], network, training=False)
+    assert len(trained[0]) == 64
+    assert 64 < len(predicted[0]) <= 512
+    assert torch.all(scores[0][:-1] >= scores[0][1:])  # best first
+    as_trained = dataclasses.replace(network, test_pre_nms_proposals=0, test_proposals=0)
+    assert as_trained.proposal_counts(False) == (2000, 64)
+    with pytest.raises(ValueError, match="test_proposals"):
+        dataclasses.replace(network, test_proposals=-1)
