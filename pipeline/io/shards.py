@@ -150,8 +150,8 @@ def load_arrow_conversion() -> None:
     pa.array([0])
 
 
-def column_array(values: Sequence[Any], type: pa.DataType) -> pa.Array:
-    """One column's values, a row each -> its Arrow array of `type`.
+def column_array(values: Sequence[Any], column_type: pa.DataType) -> pa.Array:
+    """One column's values, a row each -> its Arrow array of `column_type`.
 
     A list column of numbers whose values are all numpy arrays ((n,) for list<x>, (n, k) for
     list<fixed_size_list<x, k>>) is built from one concatenated buffer and offsets: the array
@@ -159,12 +159,12 @@ def column_array(values: Sequence[Any], type: pa.DataType) -> pa.Array:
     thousands of indices a frame). Floats are cast by numpy (round to nearest, as Arrow casts a
     Python float), integers by Arrow (an overflow raises). Anything else goes through pa.array.
     """
-    item = type.value_type if pa.types.is_list(type) else None
+    item = column_type.value_type if pa.types.is_list(column_type) else None
     fixed = item is not None and pa.types.is_fixed_size_list(item)
     scalar = item.value_type if fixed else item
     numeric = scalar is not None and (pa.types.is_integer(scalar) or pa.types.is_floating(scalar))
     if not (numeric and values and all(isinstance(v, np.ndarray) for v in values)):
-        return pa.array(values, type=type)
+        return pa.array(values, type=column_type)
     width = item.list_size if fixed else 1
     flat = np.concatenate([np.reshape(v, -1) for v in values])
     if pa.types.is_floating(scalar):
@@ -174,7 +174,7 @@ def column_array(values: Sequence[Any], type: pa.DataType) -> pa.Array:
     children = pa.array(flat, type=scalar)
     if fixed:
         children = pa.FixedSizeListArray.from_arrays(children, type=item)
-    return pa.ListArray.from_arrays(offsets, children, type=type)
+    return pa.ListArray.from_arrays(offsets, children, type=column_type)
 
 
 def fsync_directory(path: Path) -> None:
