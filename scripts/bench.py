@@ -20,6 +20,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from threadpoolctl import threadpool_limits
@@ -52,6 +53,9 @@ SOURCE_FRAMES = 4
 DATASETS = (("KITTI object", 7_481, "real"), ("Eigen raw train", 22_000, "kitti-raw"),
             ("Scene Flow", 35_000, "sceneflow"))  # fmt: skip
 PROJECTION_CORES = (8, 64, 512)
+#: The machine's own scaling (machine_scaling): rounds, and a spin of about half a second.
+MACHINE_ROUNDS = 3
+SPIN_ITERATIONS = 5_000_000
 #: Storage the projection assumes, bytes/s: one shared file server on 10 GbE for all cores, or
 #: local NVMe on every 8-core node (bandwidth grows with the nodes).
 SHARED_STORE_BYTES_PER_S = 1.25e9
@@ -182,6 +186,33 @@ def scale_projection(report: dict) -> list[dict]:
     return rows
 
 
+def _spin(iterations: int) -> int:
+    """Pure-Python arithmetic: CPU work that shares nothing between processes."""
+    total = 0
+    for i in range(iterations):
+        total += i * i
+    return total
+
+
+def machine_scaling(cores: int) -> float:
+    """This machine's own all-cores speedup on a job with no I/O and nothing shared (one spin a
+    core, serially and then in a pool of `cores` processes; median of MACHINE_ROUNDS): the ceiling
+    the pipeline's speedup is read against. Virtual cores that share a physical one, or a busy
+    host, give well under `cores`."""
+    ratios = []
+    with ProcessPoolExecutor(max_workers=cores) as pool:
+        list(pool.map(_spin, [1] * cores))  # start the workers outside the timing
+        for _ in range(MACHINE_ROUNDS):
+            start = time.perf_counter()
+            for _ in range(cores):
+                _spin(SPIN_ITERATIONS)
+            serial = time.perf_counter() - start
+            start = time.perf_counter()
+            list(pool.map(_spin, [SPIN_ITERATIONS] * cores))
+            ratios.append(serial / (time.perf_counter() - start))
+    return statistics.median(ratios)
+
+
 def peak_memory_mb(data: Path) -> float:
     """Peak resident memory of a one-worker run in a fresh process, MB."""
     code = (
@@ -214,7 +245,7 @@ def machine() -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--frames", type=int, default=64, help="repeated real frames")
+    parser.add_argument("--frames", type=int, default=256, help="repeated real frames")
     parser.add_argument("--synthetic-frames", type=int, default=64)
     parser.add_argument("--json", default="bench.json")
     args = parser.parse_args()
@@ -228,6 +259,7 @@ def main() -> None:
         generate_synthetic_kitti(synthetic, num_frames=args.synthetic_frames, progress=False)
         cores = os.cpu_count() or 1
         report: dict = {"machine": machine(), "sets": {}}
+        report["machine_all_cores_speedup"] = machine_scaling(cores)
         for name, data in (("real", real), ("synthetic", synthetic)):
             one = end_to_end(data, 1)
             every = end_to_end(data, cores)
@@ -266,6 +298,7 @@ def targets(report: dict) -> dict[str, dict]:
 
 def print_table(report: dict) -> None:
     print(f"machine: {report['machine']}")
+    print(f"its own all-cores speedup on pure CPU work: {report['machine_all_cores_speedup']:.2f}x")
     for name, result in report["sets"].items():
         print(f"\n[{name}] median ms per frame, one core")
         for stage, value in result["stages_ms_per_frame"].items():
