@@ -200,7 +200,10 @@ def test_output_shapes(preset: str) -> None:
     with torch.no_grad():
         evaluated = model({k: batch[k] for k in ("left", "right", "P2", "P3")})
     assert "disparities" not in evaluated and evaluated["disparity"].shape == (B, HEIGHT, WIDTH)
-    assert sum(len(r) for r in evaluated["rois"]) == net.proposals * B
+    # At prediction the header reads every proposal, up to the test count (tiny: 512).
+    kept = net.proposal_counts(training=False)[1]
+    assert all(0 < len(r) <= kept for r in evaluated["rois"])
+    assert [len(r) for r in evaluated["rois"]] == [len(p) for p in evaluated["proposals"]]
 
 
 def test_parameter_counts() -> None:
