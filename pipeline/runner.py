@@ -208,7 +208,7 @@ def _build_shard(
         rows=writer.rows_written,
         objects=objects,
         bytes=path.stat().st_size,
-        xxh3_128=writer.digest or "",  # set whenever the block ends without an error
+        xxh3_128=writer.digest,
         config_hash=config_hash,
         inputs_hash=inputs,
         quarantined=tuple(quarantined),

@@ -106,14 +106,7 @@ class Calibration:
     # ----------------------------------------------------------------- transforms
     def velo_points_to_rect(self, points: np.ndarray) -> np.ndarray:
         """points (N, 3+) velodyne m -> (N, 3) float64 rect m (extra columns ignored)."""
-        transform = self.velo_to_rect
-        xyz = np.asarray(points[:, :3], dtype=np.float64)
-        rect = np.empty((len(xyz), 3))
-        # (3, 3) @ (3, N) into the transposed output: the same values as xyz @ R.T, a third of
-        # the time of BLAS's (N, 3) @ (3, 3) (1.9 ms for a KITTI scan).
-        np.matmul(transform[:3, :3], xyz.T, out=rect.T)
-        rect += transform[:3, 3]
-        return rect
+        return apply_affine(self.velo_to_rect[:3], points[:, :3])
 
     def velo_points_in_front(
         self, points: np.ndarray, min_depth_m: float = 0.0
@@ -124,12 +117,11 @@ class Calibration:
         xyz = np.asarray(points[:, :3], dtype=np.float64)
         depth = xyz @ transform[2, :3] + transform[2, 3]
         index = np.flatnonzero(depth > min_depth_m)
-        return xyz[index] @ transform[:3, :3].T + transform[:3, 3], index
+        return apply_affine(transform[:3], xyz[index]), index
 
     def rect_points_to_velo(self, rect: np.ndarray) -> np.ndarray:
         """rect (N, 3) m -> (N, 3) float64 velodyne m (the inverse of velo_points_to_rect)."""
-        inverse = np.linalg.inv(self.velo_to_rect)
-        return np.asarray(rect, dtype=np.float64) @ inverse[:3, :3].T + inverse[:3, 3]
+        return apply_affine(np.linalg.inv(self.velo_to_rect)[:3], rect)
 
     def project_rect_to_uvd(self, rect: np.ndarray) -> np.ndarray:
         """rect (..., 3) m -> (..., 3) float64 (u px, v px, d px) in image 2; points need z > 0."""
@@ -183,6 +175,19 @@ def depth_from_disparity(
 def project(P: np.ndarray, rect: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """P (3, 4), rect (..., 3) m -> u (...), v (...) px and the homogeneous w (...)."""
     rect = np.asarray(rect, dtype=np.float64)
-    # (3, 3) @ (3, N): each of a, b, w a contiguous row (the values of rect @ P[:, :3].T).
-    a, b, w = (P[:, :3] @ rect.reshape(-1, 3).T + P[:, 3:4]).reshape((3, *rect.shape[:-1]))
-    return a / w, b / w, w
+    image = apply_affine(P, rect.reshape(-1, 3)).reshape(rect.shape)
+    w = image[..., 2]
+    return image[..., 0] / w, image[..., 1] / w, w
+
+
+def apply_affine(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """matrix (k, 4), points (N, 3) -> (N, k) float64: points @ matrix[:, :3].T + matrix[:, 3].
+
+    Computed as (k, 3) @ (3, N) into the transposed output: the same values, about a third of
+    the time of BLAS's (N, 3) @ (3, k) for a KITTI scan (1.9 ms).
+    """
+    xyz = np.asarray(points, dtype=np.float64)
+    out = np.empty((len(xyz), len(matrix)))
+    np.matmul(matrix[:, :3], xyz.T, out=out.T)
+    out += matrix[:, 3]
+    return out

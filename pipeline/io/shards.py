@@ -277,7 +277,6 @@ class ShardWriter:
     def __init__(self, path: Path, config: PipelineConfig) -> None:
         self.path = path
         self.rows_written = 0
-        self.digest: str | None = None  # the finished file's file_digest, set on leaving the block
         self._schema = frame_schema(config)
         self._row_group_frames = config.shards.row_group_frames
         self._buffer: list[dict[str, Any]] = []
@@ -304,6 +303,12 @@ class ShardWriter:
             use_dictionary=False,
             write_statistics=with_statistics,
         )
+
+    @property
+    def digest(self) -> str:
+        """The content digest of the bytes written so far: the finished shard's file_digest once
+        the block has ended without an error."""
+        return self._file.digest.hexdigest()
 
     def __enter__(self) -> ShardWriter:
         return self
@@ -340,7 +345,6 @@ class ShardWriter:
                 if not self._file.full:
                     os.replace(self._tmp, self.path)
                     fsync_directory(self.path.parent)
-                    self.digest = self._file.digest.hexdigest()
             else:
                 self._close_quietly()
         except OSError as error:
