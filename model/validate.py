@@ -11,11 +11,12 @@ from model.batch import to_device
 from model.collate import collate
 from model.data import ShardDataset
 from model.metrics.disparity import disparity_metrics
+from model.network import StereoObjectMatchingNet
 
 
 @torch.no_grad()
 def endpoint_error(
-    network: torch.nn.Module, dataset: ShardDataset, device: torch.device, max_frames: int
+    network: StereoObjectMatchingNet, dataset: ShardDataset, device: torch.device, max_frames: int
 ) -> float:
     """Mean over frames of the mean |predicted - LiDAR| disparity, px, at pixels with LiDAR
     disparity in (0, max_disparity); the first max_frames frames of the dataset's order."""
@@ -25,7 +26,8 @@ def endpoint_error(
     errors = []
     for sample in itertools.islice(iter(dataset), max_frames):
         batch = to_device(collate([sample]), device)
-        predicted = network(batch)["disparity"].float()[0].cpu().numpy()
+        # The stereo pass alone: the detector's proposals and header do not change the disparity.
+        predicted = network.stereo(batch)["disparity"].float()[0].cpu().numpy()
         target = batch["disparity"][0].cpu().numpy()
         target = np.where(target < max_disparity, target, 0)  # beyond the network's range: unscored
         if (target > 0).any():
