@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from pipeline.config import LidarConfig, PipelineConfig
-from pipeline.geometry.calibration import Calibration
+from pipeline.geometry.calibration import Calibration, apply_affine
 from pipeline.io.frame import Frame
 from pipeline.io.png import (
     disparity_to_png_values,
@@ -71,12 +71,11 @@ def image_candidates(
     """
     P2 = calib.P2
     low = -_HALF_PIXEL - PREFILTER_MARGIN_PX
-    w = rect @ P2[2, :3] + P2[2, 3]
-    a = rect @ P2[0, :3] + P2[0, 3]
+    a, w = apply_affine(P2[[0, 2]], rect).T  # one pass over the scan for both rows
     inside_u = (a >= low * w) & (a <= (width - _HALF_PIXEL + PREFILTER_MARGIN_PX) * w)
     index = np.flatnonzero((rect[:, 2] > min_depth_m) & ((w <= 0) | inside_u))
     w = w[index]
-    b = rect[index] @ P2[1, :3] + P2[1, 3]
+    b = apply_affine(P2[1:2], rect[index])[:, 0]
     inside_v = (b >= low * w) & (b <= (height - _HALF_PIXEL + PREFILTER_MARGIN_PX) * w)
     return index[(w <= 0) | inside_v]
 
