@@ -48,7 +48,8 @@ OUTPUT_PROBLEMS = {
 #: The errors above that mean "full": the writer then measures the rest of the file.
 _FULL = (errno.ENOSPC, errno.EDQUOT)
 _SIZE_UNITS = ((1e9, "GB"), (1e6, "MB"), (1e3, "kB"))
-_DIGEST_CHUNK = 1 << 20
+#: Bytes file_digest reads at a time (256 KiB measured as fast as whole-file reads).
+_DIGEST_CHUNK = 1 << 18
 
 
 class OutputError(Exception):
@@ -136,11 +137,15 @@ def new_digest() -> xxhash.xxh3_128:
 
 
 def file_digest(path: Path) -> str:
-    """The content digest of a file's bytes, hex (32 digits), read in chunks."""
+    """The content digest of a file's bytes, hex (32 digits), read in chunks into one buffer.
+
+    readinto a buffer of _DIGEST_CHUNK bytes: reading fresh 1 MiB bytes objects instead took
+    1.0 ms for a 1.6 MB velodyne scan here (each a new large allocation), this 0.18 ms."""
     digest = new_digest()
-    with open(path, "rb") as handle:
-        while chunk := handle.read(_DIGEST_CHUNK):
-            digest.update(chunk)
+    view = memoryview(bytearray(_DIGEST_CHUNK))
+    with open(path, "rb", buffering=0) as handle:
+        while count := handle.readinto(view):
+            digest.update(view[:count])
     return digest.hexdigest()
 
 
