@@ -28,7 +28,7 @@ from threadpoolctl import threadpool_limits
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(PROJECT_ROOT))
 
-from pipeline.config import PipelineConfig, ShardConfig  # noqa: E402
+from pipeline.config import PipelineConfig  # noqa: E402
 from pipeline.engine import RunOptions, run_pipeline  # noqa: E402
 from pipeline.io.kitti import discover_frames, read_frame  # noqa: E402
 from pipeline.io.kitti_raw import discover_raw  # noqa: E402
@@ -40,7 +40,6 @@ from pipeline.testdata import SAMPLE_KITTI_OBJECT, make_stereo_dataset  # noqa: 
 from stages import STAGES  # noqa: E402
 
 KITTI_OBJECT = SAMPLE_KITTI_OBJECT
-BENCH_FRAMES_PER_SHARD = 8
 #: Targets of issue 13 on one worker (frames/s) and for all cores against one.
 TARGET_REAL_FPS = 70.0
 TARGET_SYNTHETIC_FPS = 45.0
@@ -103,14 +102,16 @@ def end_to_end(data: Path, workers: int) -> dict[str, float]:
     (it pays each process's one-time costs: pyarrow's first array imports pandas, the 3D-RPN's
     search tables of each calibration; a dataset's thousands of frames a worker amortise them).
 
-    Shards of BENCH_FRAMES_PER_SHARD frames, so that a small set still has a few shards a core.
+    The default shard layout (ShardConfig: 32 frames a shard, 8 a row group), as users get it;
+    each run writes into a folder of its own, as a first build does (rebuilding over existing
+    shards adds the removal of the old files).
     """
     refs = discover_frames(data)
     options = RunOptions(workers=workers, force=True, progress=False)
-    config = PipelineConfig(shards=ShardConfig(frames_per_shard=BENCH_FRAMES_PER_SHARD))
+    config = PipelineConfig()
     with tempfile.TemporaryDirectory() as tmp:
-        cold = run_pipeline(refs, Path(tmp), config, options)
-        summary = run_pipeline(refs, Path(tmp), config, options)
+        cold = run_pipeline(refs, Path(tmp) / "cold", config, options)
+        summary = run_pipeline(refs, Path(tmp) / "warm", config, options)
     return {
         "frames": summary.frames_done,
         "seconds": summary.seconds,
@@ -246,7 +247,7 @@ def machine() -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--frames", type=int, default=256, help="repeated real frames")
-    parser.add_argument("--synthetic-frames", type=int, default=64)
+    parser.add_argument("--synthetic-frames", type=int, default=128)
     parser.add_argument("--json", default="bench.json")
     args = parser.parse_args()
     from pipeline.synthetic import generate_synthetic_kitti
