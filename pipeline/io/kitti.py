@@ -15,13 +15,15 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
+
 from pipeline.io.calib import read_calibration
 from pipeline.io.errors import InputError
 from pipeline.io.frame import Frame
 from pipeline.io.images import read_checked_png, read_stereo_pair
 from pipeline.io.kitti_raw import read_raw_frame
 from pipeline.io.labels import ObjectLabels, read_labels
-from pipeline.io.png import decode_disparity_png
+from pipeline.io.png import decode_disparity_values
 from pipeline.io.refs import KITTI_OBJECT, KITTI_RAW, SCENEFLOW, VKITTI2, FrameRef
 from pipeline.io.sceneflow import read_sceneflow_frame
 from pipeline.io.velodyne import VELODYNE_ROW_BYTES, read_velodyne
@@ -84,7 +86,7 @@ def _dense_disparity(ref: FrameRef, width: int, height: int) -> tuple[bytes | No
         raise InputError(
             path, f"dense disparity is {dense_width}x{dense_height}, image is {width}x{height}"
         )
-    return data, int((decode_disparity_png(data, path) > 0).sum())
+    return data, int(np.count_nonzero(decode_disparity_values(data, path)))
 
 
 def read_object_frame(

@@ -147,9 +147,15 @@ def _chunk(kind: bytes, body: bytes) -> bytes:
 
 def decode_disparity_png(data: bytes, path: str | Path = "<disparity png>") -> np.ndarray:
     """KITTI uint16 disparity PNG bytes -> (H, W) float32 px, 0 = no measurement."""
+    return png_values_to_disparity(decode_disparity_values(data, path))
+
+
+def decode_disparity_values(data: bytes, path: str | Path = "<disparity png>") -> np.ndarray:
+    """KITTI uint16 disparity PNG bytes -> (H, W) uint16 values round(256 d), 0 = no measurement
+    (what counting valid pixels needs: no float map)."""
     image = decode_png(data, path)
     if image.dtype != np.uint16 or image.ndim != 2:
         raise InputError(
             path, f"disparity PNG must be 16-bit grey, got {image.dtype} {image.shape}"
         )
-    return png_values_to_disparity(image)
+    return image
