@@ -120,14 +120,20 @@ def pairwise_iou(boxes1: np.ndarray, boxes2: np.ndarray) -> np.ndarray:
     xp = array_namespace(boxes1)
     low = xp.maximum(boxes1[:, None, :3], boxes2[None, :, :3])
     high = xp.minimum(boxes1[:, None, 3:], boxes2[None, :, 3:])
-    intersection = xp.prod(xp.clip(high - low, 0, None), axis=-1)
-    volume1 = xp.prod(boxes1[:, 3:] - boxes1[:, :3], axis=-1)
-    volume2 = xp.prod(boxes2[:, 3:] - boxes2[:, :3], axis=-1)
+    intersection = _volume(xp.clip(high - low, 0, None))
+    volume1 = _volume(boxes1[:, 3:] - boxes1[:, :3])
+    volume2 = _volume(boxes2[:, 3:] - boxes2[:, :3])
     union = volume1[:, None] + volume2[None, :] - intersection
     positive = union > 0
     # Dividing by 1 where the union is empty keeps torch's gradients finite.
     ratio = intersection / xp.where(positive, union, 1.0)
     return xp.where(positive, ratio, xp.where(xp.isnan(union), union, 0.0))
+
+
+def _volume(extents: np.ndarray) -> np.ndarray:
+    """extents (..., 3) px -> (...) their product, as two multiplies: the same values as a
+    product reduction (left to right), which numpy runs several times slower over an axis of 3."""
+    return extents[..., 0] * extents[..., 1] * extents[..., 2]
 
 
 def encode(targets: np.ndarray, anchors: np.ndarray) -> np.ndarray:
