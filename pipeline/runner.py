@@ -22,6 +22,7 @@ from typing import Any
 from threadpoolctl import threadpool_limits
 
 from pipeline.config import PipelineConfig
+from pipeline.io.digests import recording_input_digests
 from pipeline.io.errors import InputError
 from pipeline.io.frame import Frame
 from pipeline.io.kitti import FrameRef, read_frame
@@ -179,16 +180,17 @@ def _build_shard(
 ) -> ShardOutcome:
     start = time.perf_counter()
     config_hash = config.config_hash(SCHEMA_VERSION)
-    inputs = compute_inputs_hash(task.frames)
     shards_dir = out_dir / SHARDS_FOLDER
-    if not force and entry_is_current(shards_dir, previous, config_hash, inputs):
-        assert previous is not None
-        return ShardOutcome(previous, True, time.perf_counter() - start)
+    if not force and previous is not None:
+        inputs = compute_inputs_hash(task.frames)
+        if entry_is_current(shards_dir, previous, config_hash, inputs):
+            return ShardOutcome(previous, True, time.perf_counter() - start)
     quarantined: list[QuarantineRecord] = []
     errors: list[ErrorRecord] = []
     objects = 0
     path = task.path(out_dir)
-    with ShardWriter(path, config) as writer:
+    # The inputs hash is of the bytes the readers read (pipeline.io.digests), not a second read.
+    with ShardWriter(path, config) as writer, recording_input_digests() as digests:
         for ref in task.frames:
             result = _frame_result(ref, config)
             if isinstance(result, QuarantineRecord):
@@ -200,6 +202,7 @@ def _build_shard(
                 objects += len(result["objects"])
             if on_frame is not None:
                 on_frame()
+    inputs = compute_inputs_hash(task.frames, digests)
     entry = ShardEntry(
         path=task.relative_path,
         split=task.split,

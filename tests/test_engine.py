@@ -14,9 +14,16 @@ import pytest
 
 from pipeline.config import PipelineConfig, ShardConfig
 from pipeline.engine import RunOptions, run_pipeline
+from pipeline.io.digests import file_digest
 from pipeline.io.kitti import discover_frames
-from pipeline.io.manifest import MANIFEST_NAME, QUARANTINE_NAME, SUCCESS_NAME, RunLock
-from pipeline.io.shards import file_digest
+from pipeline.io.manifest import (
+    MANIFEST_NAME,
+    QUARANTINE_NAME,
+    SUCCESS_NAME,
+    RunLock,
+    inputs_hash,
+)
+from pipeline.runner import plan_shards
 from pipeline.testdata import make_stereo_dataset
 from tests.conftest import PROJECT_ROOT, cropped_png
 
@@ -68,9 +75,12 @@ def test_rerun_skips_current_and_rebuilds_damaged_shards(dataset: Path, tmp_path
     first = _outputs(out)
     shards = out / "shards" / "training"
     manifest = json.loads((out / "shards" / MANIFEST_NAME).read_text())
-    # The digest taken while writing is the one of the file on disk.
+    # The digest taken while writing is the one of the file on disk, and the inputs hash taken
+    # from the bytes the readers read is the one of the input files as they are on disk.
+    tasks = {t.relative_path: t for t in plan_shards(discover_frames(dataset), 2)}
     for entry in manifest["shards"]:
         assert entry["xxh3_128"] == file_digest(out / "shards" / entry["path"])
+        assert entry["inputs_hash"] == inputs_hash(tasks[entry["path"]].frames)
     again = _run(dataset, out, workers=1)
     assert (again.shards_built, again.shards_skipped, again.frames_skipped) == (0, 4, 7)
     (shards / "training-00001.parquet").unlink()

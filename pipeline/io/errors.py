@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from pipeline.io.digests import note_input_bytes
+
 
 class InputError(ValueError):
     """A dataset file that cannot be used: missing, truncated, undecodable or malformed.
@@ -20,11 +22,14 @@ class InputError(ValueError):
 
 
 def read_input_bytes(path: str | Path, what: str) -> bytes:
-    """The bytes of a dataset file; InputError "<what> is missing" when it is not there."""
+    """The bytes of a dataset file; InputError "<what> is missing" when it is not there. Every
+    reader reads its files through here."""
     try:
-        return Path(path).read_bytes()
+        data = Path(path).read_bytes()
     except FileNotFoundError:
         raise InputError(path, f"{what} is missing") from None
+    note_input_bytes(path, data)  # for the shard's inputs hash (pipeline.io.digests)
+    return data
 
 
 def read_input_text(path: str | Path, what: str) -> str:

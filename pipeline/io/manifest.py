@@ -20,13 +20,14 @@ from __future__ import annotations
 import fcntl
 import json
 import os
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import IO, Any
 
+from pipeline.io.digests import file_digest, new_digest
 from pipeline.io.kitti import FrameRef
-from pipeline.io.shards import TEMPORARY_PREFIX, atomic_write_bytes, file_digest, new_digest
+from pipeline.io.shards import TEMPORARY_PREFIX, atomic_write_bytes
 
 MANIFEST_NAME = "_manifest.json"
 SUCCESS_NAME = "_SUCCESS"
@@ -95,16 +96,21 @@ class ShardEntry:
         return data
 
 
-def inputs_hash(frames: Iterable[FrameRef]) -> str:
+def inputs_hash(frames: Iterable[FrameRef], known: Mapping[Path, str] | None = None) -> str:
     """xxh3_128 hex over the relative names and contents of every input file of these frames.
 
-    Contents, not timestamps: a copied or moved dataset keeps its shards valid.
+    Contents, not timestamps: a copied or moved dataset keeps its shards valid. known: digests
+    of files already read, by path (pipeline.io.digests.recording_input_digests); the others
+    are read here.
     """
+    known = known or {}
     digest = new_digest()
     for ref in frames:
         for name, path in ref.input_files():  # every layout names its own files
             digest.update(f"{name}\0".encode())
-            if path.is_file():
+            if path in known:
+                digest.update(known[path].encode())
+            elif path.is_file():
                 digest.update(file_digest(path).encode())
             else:
                 digest.update(b"missing")

@@ -11,9 +11,7 @@ raises OutputError naming the file and what is wrong, and leaves no temporary be
 device fills in the middle of a shard, the writer goes on measuring without storing, so the error
 says how large the whole shard is.
 
-Content digests (of shards and of input files) are xxh3_128 (`xxhash`): they detect changed or
-damaged files, which a 128-bit non-cryptographic hash does at 17 GB/s where sha256 ran at 1.6
-GB/s (3.4 ms of a real frame's 30). The shard's is taken from the bytes as they are written.
+The shard's content digest (pipeline.io.digests) is taken from the bytes as they are written.
 """
 
 from __future__ import annotations
@@ -29,10 +27,10 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-import xxhash
 
 from pipeline import __version__
 from pipeline.config import PipelineConfig
+from pipeline.io.digests import new_digest
 from schemas.frames import METADATA_KEY, SCHEMA_NAME, SCHEMA_VERSION, UNCOMPRESSED_COLUMNS
 from schemas.frames import frame_schema as build_frame_schema
 
@@ -48,8 +46,6 @@ OUTPUT_PROBLEMS = {
 #: The errors above that mean "full": the writer then measures the rest of the file.
 _FULL = (errno.ENOSPC, errno.EDQUOT)
 _SIZE_UNITS = ((1e9, "GB"), (1e6, "MB"), (1e3, "kB"))
-#: Bytes file_digest reads at a time (256 KiB measured as fast as whole-file reads).
-_DIGEST_CHUNK = 1 << 18
 
 
 class OutputError(Exception):
@@ -129,24 +125,6 @@ def read_shard_metadata(path: str | Path) -> dict[str, Any]:
     if METADATA_KEY not in metadata:
         raise ValueError(f"{path}: not a shard of this pipeline (no {METADATA_KEY!r} metadata)")
     return json.loads(metadata[METADATA_KEY])
-
-
-def new_digest() -> xxhash.xxh3_128:
-    """An empty content digest (xxh3_128; `.update(bytes)`, `.hexdigest()`)."""
-    return xxhash.xxh3_128()
-
-
-def file_digest(path: Path) -> str:
-    """The content digest of a file's bytes, hex (32 digits), read in chunks into one buffer.
-
-    readinto a buffer of _DIGEST_CHUNK bytes: reading fresh 1 MiB bytes objects instead took
-    1.0 ms for a 1.6 MB velodyne scan here (each a new large allocation), this 0.18 ms."""
-    digest = new_digest()
-    view = memoryview(bytearray(_DIGEST_CHUNK))
-    with open(path, "rb", buffering=0) as handle:
-        while count := handle.readinto(view):
-            digest.update(view[:count])
-    return digest.hexdigest()
 
 
 def load_arrow_conversion() -> None:
