@@ -40,6 +40,8 @@ _GREY16_IHDR_TAIL = bytes([16, 0, 0, 0, 0])
 _NO_FILTER = 0
 _IHDR_END = 24  # signature (8) + chunk length (4) + "IHDR" (4) + width (4) + height (4)
 _CHUNK_OVERHEAD = 12  # length (4) + type (4) + CRC (4)
+_CHUNK_HEAD = struct.Struct(">I4s")  # a chunk's length and type
+_CHUNK_CRC = struct.Struct(">I")
 
 
 def png_size(data: bytes, path: str | Path) -> tuple[int, int]:
@@ -63,12 +65,11 @@ def check_png_chunks(data: bytes, path: str | Path) -> None:
     while True:
         if position + _CHUNK_OVERHEAD > end:
             raise InputError(path, "PNG does not decode (truncated: no IEND chunk)")
-        (length,) = struct.unpack(">I", data[position : position + 4])
-        kind = data[position + 4 : position + 8]
+        length, kind = _CHUNK_HEAD.unpack_from(data, position)
         body_end = position + 8 + length
         if body_end + 4 > end:
             raise InputError(path, f"PNG does not decode (truncated inside a {kind!r} chunk)")
-        (crc,) = struct.unpack(">I", data[body_end : body_end + 4])
+        (crc,) = _CHUNK_CRC.unpack_from(data, body_end)
         if isal_zlib.crc32(view[position + 4 : body_end]) != crc:
             raise InputError(path, f"PNG does not decode (CRC error in a {kind!r} chunk)")
         seen_data |= kind == b"IDAT"
