@@ -6,13 +6,14 @@ front of the camera and its rounded pixel (nearest integer; pixel centres at int
 bounds checked after rounding) is inside the image. Where several points land on one pixel the
 nearest (largest disparity) wins, deterministically.
 
-Speed: about four fifths of a KITTI scan lie behind or beside the camera. A pre-filter keeps only
-the points whose P2 projection falls within the image grown by PREFILTER_MARGIN_PX, as linear
-inequalities in the homogeneous coordinates (no division), and only those are projected (by
-Calibration.project_rect_to_uvd, as before); all of it is float64, so the map is the one of
-projecting every point. The nearest point of
-a pixel is a maximum of KITTI PNG values (round(256 d) is monotone in d), taken with
-np.maximum.at rather than a sort.
+Speed: one (8, 3) @ (3, N) product gives every point's rect coordinates and its homogeneous P2
+and P3 coordinates (Calibration.velo_points_with_projections: P @ R0 @ Tr composed, the devkit's
+form), so the scan is read once. About four fifths of a KITTI scan lie behind or beside the
+camera: a pre-filter keeps only the points whose P2 projection falls within the image grown by
+PREFILTER_MARGIN_PX, as linear inequalities in the homogeneous coordinates (no division), and
+only those are divided out; all of it is float64, so the map is the one of projecting every
+point. The nearest point of a pixel is a maximum of KITTI PNG values (round(256 d) is monotone
+in d), taken with np.maximum.at rather than a sort.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import cv2
 import numpy as np
 
 from pipeline.config import LidarConfig, PipelineConfig
-from pipeline.geometry.calibration import Calibration, apply_affine
+from pipeline.geometry.calibration import Calibration
 from pipeline.io.frame import Frame
 from pipeline.io.png import (
     disparity_to_png_values,
@@ -59,41 +60,42 @@ _HALF_PIXEL = 0.5
 
 
 def image_candidates(
-    rect: np.ndarray, calib: Calibration, width: int, height: int, min_depth_m: float
+    depth: np.ndarray, image: np.ndarray, width: int, height: int, min_depth_m: float
 ) -> np.ndarray:
-    """rect (M, 3) m -> (K,) int64 indices of the points in front (z > min_depth_m) whose P2
-    projection lies within the image grown by PREFILTER_MARGIN_PX: a superset of the points
-    project_points_to_pixels keeps, about a fifth of a KITTI scan.
+    """depth (M,) rect z m and image (M, 5) (Calibration.velo_points_with_projections) -> (K,)
+    int64 indices of the points in front (z > min_depth_m) whose P2 projection lies within the
+    image grown by PREFILTER_MARGIN_PX: a superset of the points project_points_to_pixels keeps,
+    about a fifth of a KITTI scan.
 
-    With (a, b, w) = P2 @ [X, 1], u = a / w >= low is tested as a >= low * w (w > 0): one dot
-    product per row of P2 and no division. Points with w <= 0 (none in front of a KITTI camera)
-    are kept for the exact projection to decide.
+    With (a, b, w) = P2 @ [X, 1], u = a / w >= low is tested as a >= low * w (w > 0): no
+    division. Points with w <= 0 (none in front of a KITTI camera) are kept for the exact
+    projection to decide.
     """
-    P2 = calib.P2
     low = -_HALF_PIXEL - PREFILTER_MARGIN_PX
-    a, w = apply_affine(P2[[0, 2]], rect).T  # one pass over the scan for both rows
+    a, w = image[:, 0], image[:, 2]
     inside_u = (a >= low * w) & (a <= (width - _HALF_PIXEL + PREFILTER_MARGIN_PX) * w)
-    index = np.flatnonzero((rect[:, 2] > min_depth_m) & ((w <= 0) | inside_u))
-    w = w[index]
-    b = apply_affine(P2[1:2], rect[index])[:, 0]
+    index = np.flatnonzero((depth > min_depth_m) & ((w <= 0) | inside_u))
+    b, w = image[index, 1], w[index]
     inside_v = (b >= low * w) & (b <= (height - _HALF_PIXEL + PREFILTER_MARGIN_PX) * w)
     return index[(w <= 0) | inside_v]
 
 
 def project_points_to_pixels(
-    rect: np.ndarray, calib: Calibration, width: int, height: int, min_depth_m: float
+    depth: np.ndarray, image: np.ndarray, width: int, height: int, min_depth_m: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """rect (M, 3) m -> flat pixel index (K,) int64 (v * W + u), disparity (K,) float64 px.
+    """depth (M,) rect z m, image (M, 5) (Calibration.velo_points_with_projections) -> flat
+    pixel index (K,) int64 (v * W + u), disparity (K,) float64 px.
 
-    Only points in front of the camera (z > min_depth_m) whose rounded pixel is inside the image,
-    projected by Calibration.project_rect_to_uvd (only image_candidates' points are).
+    Only points in front of the camera (z > min_depth_m) whose rounded pixel is inside the image;
+    only image_candidates' points are divided out.
     """
-    candidates = image_candidates(rect, calib, width, height, min_depth_m)
-    uvd = calib.project_rect_to_uvd(rect[candidates])
-    u = np.rint(uvd[:, 0]).astype(np.int64)
-    v = np.rint(uvd[:, 1]).astype(np.int64)
+    projected = image[image_candidates(depth, image, width, height, min_depth_m)]
+    u_left = projected[:, 0] / projected[:, 2]
+    u = np.rint(u_left).astype(np.int64)
+    v = np.rint(projected[:, 1] / projected[:, 2]).astype(np.int64)
+    disparity = u_left - projected[:, 3] / projected[:, 4]
     inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
-    return v[inside] * width + u[inside], uvd[inside, 2]
+    return v[inside] * width + u[inside], disparity[inside]
 
 
 def nearest_per_pixel(flat_index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
@@ -124,20 +126,21 @@ def bleeding_mask(disparity: np.ndarray, config: LidarConfig) -> np.ndarray:
 
 
 def lidar_to_sparse_disparity(
-    points_velo: np.ndarray,
-    calib: Calibration,
-    width: int,
-    height: int,
-    config: LidarConfig,
-    rect: np.ndarray | None = None,
+    points_velo: np.ndarray, calib: Calibration, width: int, height: int, config: LidarConfig
 ) -> SparseDisparity:
-    """points (M, 3+) velodyne m -> the frame's SparseDisparity (see its fields).
+    """points (M, 3+) velodyne m -> the frame's SparseDisparity (see its fields)."""
+    rect, image = calib.velo_points_with_projections(points_velo)
+    return sparse_disparity_of_projections(rect[:, 2], image, width, height, config)
 
-    rect: the same points already in rect coordinates (M, 3) m, if the caller has them.
-    """
-    if rect is None:
-        rect = calib.velo_points_to_rect(points_velo)
-    flat_index, disparity = project_points_to_pixels(rect, calib, width, height, config.min_depth_m)
+
+def sparse_disparity_of_projections(
+    depth: np.ndarray, image: np.ndarray, width: int, height: int, config: LidarConfig
+) -> SparseDisparity:
+    """depth (M,) rect z m and image (M, 5) of a scan (Calibration.velo_points_with_projections)
+    -> its SparseDisparity."""
+    flat_index, disparity = project_points_to_pixels(
+        depth, image, width, height, config.min_depth_m
+    )
     # round(256 d) is monotone in d: the largest stored value is the nearest point's, and points
     # a PNG cannot hold (value 0) never win over one it can.
     values = disparity_to_png_values(disparity)
@@ -158,9 +161,9 @@ def lidar_to_sparse_disparity(
 def run(frame: Frame, config: PipelineConfig, upstream: Mapping[str, Any]) -> dict[str, Any]:
     """Columns disparity_png, num_lidar_in_image, num_lidar_pixels; in memory _disparity (the
     stored map, (H, W) float32 px) and _rect_points (the whole scan in rect, (M, 3) m)."""
-    rect = frame.calib.velo_points_to_rect(frame.velodyne)
-    sparse = lidar_to_sparse_disparity(
-        frame.velodyne, frame.calib, frame.width, frame.height, config.lidar, rect
+    rect, image = frame.calib.velo_points_with_projections(frame.velodyne)
+    sparse = sparse_disparity_of_projections(
+        rect[:, 2], image, frame.width, frame.height, config.lidar
     )
     return {
         "disparity_png": encode_uint16_png(sparse.stored),

@@ -108,6 +108,17 @@ class Calibration:
         """points (N, 3+) velodyne m -> (N, 3) float64 rect m (extra columns ignored)."""
         return apply_affine(self.velo_to_rect[:3], points[:, :3])
 
+    def velo_points_with_projections(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """points (N, 3+) velodyne m -> rect (N, 3) float64 m and image (N, 5) float64: the
+        homogeneous P2 @ [rect, 1] (3 columns) and rows 0 and 2 of P3 @ [rect, 1], so that u_left
+        = image[:, 0] / image[:, 2], v = image[:, 1] / image[:, 2] and u_right = image[:, 3] /
+        image[:, 4]. One (8, 3) @ (3, N) product of the composed transforms reads the scan once
+        (P @ R0 @ Tr, as the devkit writes the projection)."""
+        transform = self.velo_to_rect
+        rows = np.vstack([transform[:3], self.P2 @ transform, (self.P3 @ transform)[[0, 2]]])
+        product = apply_affine(rows, points[:, :3])
+        return product[:, :3], product[:, 3:]
+
     def velo_points_in_front(
         self, points: np.ndarray, min_depth_m: float = 0.0
     ) -> tuple[np.ndarray, np.ndarray]:
