@@ -66,8 +66,10 @@ from pipeline.geometry.uvd import (
 _EXTENT_MARGIN = 0.01
 #: Safety margin added to sampled reaches, px (rounding only: the tables are exact otherwise).
 _REACH_MARGIN_PX = 1e-6
-#: Relative slack of the candidate search's IoU bound test (rounding only).
-_BOUND_SLACK = 1e-9
+#: Relative slack of the candidate search's IoU bound test, for rounding only: the test runs in
+#: float32 (under 1e-6 relative error from its casts and five roundings), so 1e-5 keeps every
+#: anchor the exact bound keeps, and a few more candidates at most (their exact IoU decides).
+_BOUND_SLACK = 1e-5
 #: Reach tables kept per calibration, image size and configuration (KITTI has a few calibrations).
 _REACH_CACHE_SIZE = 8
 
@@ -500,18 +502,19 @@ class AnchorGrid:
         js = np.flatnonzero(keep(f_v * f_ud.max(axis=1, initial=0)[:, None]).any(axis=0))
 
         # The exact bound I' / (max(A', I') + B - I') >= min_iou on the block (ntk, nj, ni) left,
-        # as I' (1 + min_iou) >= min_iou (max(A', I') + B) (in place, with a hair of slack so
-        # that rounding never drops an anchor); it is at most I' / B, so it keeps no anchor that
-        # the factors ruled out. NaN (invalid anchors) compares false.
-        inter = inter_ud[:, None, i_s] * inter_v[:, js, None]
-        area_ud = ((u_hi - u_lo) * (d_hi - d_lo))[:, None, i_s]
-        volume = area_ud * reach.row_min_extent[t_of, k_of][:, js, None]
+        # as I' (1 + min_iou) >= min_iou (max(A', I') + B) (in place, in float32 with the slack
+        # of _BOUND_SLACK so that rounding never drops an anchor); it is at most I' / B, so it
+        # keeps no anchor that the factors ruled out. NaN (invalid anchors) compares false.
+        block = np.float32  # a bound only: float32 halves the block's memory traffic
+        inter = inter_ud[:, None, i_s].astype(block) * inter_v[:, js, None].astype(block)
+        area_ud = ((u_hi - u_lo) * (d_hi - d_lo))[:, None, i_s].astype(block)
+        volume = area_ud * reach.row_min_extent[t_of, k_of][:, js, None].astype(block)
         with np.errstate(invalid="ignore"):
             if min_iou > 0:
                 np.maximum(volume, inter, out=volume)
-                volume += float(np.prod(extent))
-                volume *= min_iou * (1 - _BOUND_SLACK)
-                inter *= 1 + min_iou
+                volume += block(np.prod(extent))
+                volume *= block(min_iou * (1 - _BOUND_SLACK))
+                inter *= block(1 + min_iou)
                 kept = inter >= volume
             else:
                 kept = (inter > 0) & ~np.isnan(volume)
