@@ -505,7 +505,9 @@ class AnchorGrid:
         # as I' (1 + min_iou) >= min_iou (max(A', I') + B) (in place, in float32 with the slack
         # of _BOUND_SLACK so that rounding never drops an anchor); it is at most I' / B, so it
         # keeps no anchor that the factors ruled out. NaN (invalid anchors) compares false.
-        block = np.float32  # a bound only: float32 halves the block's memory traffic
+        # A bound only: float32 halves the block's memory traffic. IoU > 0 (min_iou = 0) stays
+        # float64, where a product of small overlaps must not underflow to 0.
+        block = np.float32 if min_iou > 0 else np.float64
         inter = inter_ud[:, None, i_s].astype(block) * inter_v[:, js, None].astype(block)
         area_ud = ((u_hi - u_lo) * (d_hi - d_lo))[:, None, i_s].astype(block)
         volume = area_ud * reach.row_min_extent[t_of, k_of][:, js, None].astype(block)
