@@ -35,7 +35,7 @@ from pipeline.io.kitti_raw import discover_raw  # noqa: E402
 from pipeline.io.refs import FrameRef  # noqa: E402
 from pipeline.io.rows import frame_row  # noqa: E402
 from pipeline.io.sceneflow import discover_sceneflow  # noqa: E402
-from pipeline.io.shards import write_shard  # noqa: E402
+from pipeline.io.shards import ShardWriter  # noqa: E402
 from pipeline.testdata import SAMPLE_KITTI_OBJECT, make_stereo_dataset  # noqa: E402
 from stages import STAGES  # noqa: E402
 
@@ -65,34 +65,47 @@ CORES_PER_NODE = 8
 def stage_times(data: Path, config: PipelineConfig) -> dict[str, float]:
     """Median ms per frame of reading, each stage, row assembly and shard writing, on one core
     (BLAS single-threaded, as in a shard worker)."""
-    with threadpool_limits(limits=1):
-        return _stage_times(data, config)
+    with threadpool_limits(limits=1), tempfile.TemporaryDirectory() as tmp:
+        return _stage_times(data, config, Path(tmp))
 
 
-def _stage_times(data: Path, config: PipelineConfig) -> dict[str, float]:
+def _stage_times(data: Path, config: PipelineConfig, out: Path) -> dict[str, float]:
+    """Rows stream into shards of the configured size as a run writes them (a row group at a
+    time, so memory is reused as in a run): writing is the time in the shard writer, per frame,
+    the median over shards."""
     times: dict[str, list[float]] = {"read": [], "row": [], "write": []}
     for stage in STAGES:
         times[stage.__name__.split(".")[-1]] = []
-    rows = []
-    for ref in discover_frames(data):
-        start = time.perf_counter()
-        frame = read_frame(ref, config.allow_missing_right, config.decode_images)
-        times["read"].append(time.perf_counter() - start)
-        outputs: dict = {}
-        for stage in STAGES:
+    refs = discover_frames(data)
+    per_shard = config.shards.frames_per_shard
+    size = 0
+    for first in range(0, len(refs), per_shard):
+        shard = refs[first : first + per_shard]
+        writing = 0.0
+        writer = ShardWriter(out / f"bench-{first:06d}.parquet", config)
+        with writer:
+            for ref in shard:
+                start = time.perf_counter()
+                frame = read_frame(ref, config.allow_missing_right, config.decode_images)
+                times["read"].append(time.perf_counter() - start)
+                outputs: dict = {}
+                for stage in STAGES:
+                    start = time.perf_counter()
+                    outputs.update(stage.run(frame, config, outputs))
+                    times[stage.__name__.split(".")[-1]].append(time.perf_counter() - start)
+                start = time.perf_counter()
+                row = frame_row(frame, outputs)
+                times["row"].append(time.perf_counter() - start)
+                start = time.perf_counter()
+                writer.add(row)
+                writing += time.perf_counter() - start
             start = time.perf_counter()
-            outputs.update(stage.run(frame, config, outputs))
-            times[stage.__name__.split(".")[-1]].append(time.perf_counter() - start)
-        start = time.perf_counter()
-        rows.append(frame_row(frame, outputs))
-        times["row"].append(time.perf_counter() - start)
-    with tempfile.TemporaryDirectory() as tmp:
-        start = time.perf_counter()
-        size = write_shard(Path(tmp) / "bench.parquet", rows, config)
-        times["write"] = [(time.perf_counter() - start) / len(rows)]
+        writing += time.perf_counter() - start  # the last row group, the footer, fsync, rename
+        times["write"].append(writing / len(shard))
+        size += writer.path.stat().st_size
     result = {name: 1000 * statistics.median(values) for name, values in times.items()}
     result["total"] = sum(result.values())
-    result["shard_bytes_per_frame"] = size / len(rows)
+    result["shard_bytes_per_frame"] = size / len(refs)
     return result
 
 
@@ -215,11 +228,15 @@ def machine_scaling(cores: int) -> float:
 
 
 def peak_memory_mb(data: Path) -> float:
-    """Peak resident memory of a one-worker run in a fresh process, MB."""
+    """Peak resident memory of a one-worker run in a fresh process, MB.
+
+    Read from /proc/self/status VmHWM, the high-water mark of the process's own memory:
+    getrusage's ru_maxrss survives exec on Linux, so a child started from this process reported
+    the benchmark's own peak (704 MB last round, against 198-252 MB measured apart)."""
     code = (
-        "import resource, sys; from pipeline.cli import main; "
+        "import re, sys; from pathlib import Path; from pipeline.cli import main; "
         f"main(['run', '--data', {str(data)!r}, '--out', sys.argv[1], '--workers', '1']); "
-        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
+        "print(re.search(r'VmHWM:\\s*(\\d+) kB', Path('/proc/self/status').read_text())[1])"
     )
     with tempfile.TemporaryDirectory() as tmp:
         result = subprocess.run(
