@@ -2,7 +2,9 @@
 
 Same frames (the shared real stereo frame repeated), same process, one core, in alternating
 rounds so that a busy machine slows all of them alike; ratios are taken within a round and the
-median round is reported. Each is timed from the files on disk to its output on disk:
+median round is reported. A first round warms each contender up (one-time costs of a process,
+which a dataset's thousands of frames amortise, as `make bench` does for its end-to-end runs); its
+ratio is printed beside, not ranked. Each is timed from the files on disk to its output on disk:
 - ours: `python -m pipeline run` with one worker: every stage (LiDAR disparity PNG, points in
   boxes, (u, v, d) boxes, 3D-RPN targets, occupancy), Parquet shards written and fsynced.
 - pseudo-LiDAR style: our own code written the way pseudo-LiDAR's preprocessing/generate_disp.py
@@ -185,6 +187,9 @@ def main() -> None:
             "pseudo_lidar_disparity_only": lambda out: run_pseudo_lidar(data, out),
             "per_point_loop": lambda out: run_loop(data, out, LOOP_FRAMES),
         }
+        # A first round pays each contender's one-time costs in this process (ours: pyarrow's
+        # first conversion importing pandas, the 3D-RPN's search tables): reported, not ranked.
+        cold = {name: _rate(run, work) for name, run in contenders.items()}
         rounds = [{name: _rate(run, work) for name, run in contenders.items()}
                   for _ in range(args.rounds)]  # fmt: skip
     finally:
@@ -198,6 +203,8 @@ def main() -> None:
         "machine": machine(),
         "frames": args.frames,
         "loop_frames": LOOP_FRAMES,
+        "cold_round": cold,
+        "cold_ratio_vs_pseudo_lidar": cold["ours_all_stages"] / cold["pseudo_lidar_disparity_only"],
         "rounds": rounds,
         "frames_per_second": {n: statistics.median(r[n] for r in rounds) for n in rounds[0]},
         "ratios": {n: statistics.median(v) for n, v in ratios.items()},
@@ -215,8 +222,10 @@ def print_report(report: dict) -> None:
     ours = report["ratios"]["ours_vs_pseudo_lidar"]
     low, high = report["ratio_range"]["ours_vs_pseudo_lidar"]
     verdict = "met" if ours >= TARGET_RATIO else "NOT met"
+    cold = report["cold_ratio_vs_pseudo_lidar"]
     print(f"\nours (every stage) / pseudo-LiDAR style (disparity only): {ours:.2f}x "
-          f"(rounds {low:.2f}-{high:.2f}; target {TARGET_RATIO}x: {verdict})")  # fmt: skip
+          f"(rounds {low:.2f}-{high:.2f}; target {TARGET_RATIO}x: {verdict}; "
+          f"first round in the process, not ranked: {cold:.2f}x)")  # fmt: skip
     loop = report["ratios"]["ours_vs_per_point_loop"]
     print(f"ours (every stage) / per-point loop (disparity only):     {loop:.0f}x")
 
