@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from pipeline.config import LidarConfig, PipelineConfig
-from pipeline.geometry.calibration import Calibration
+from pipeline.geometry.calibration import Calibration, uvd_of_stereo_rows
 from pipeline.io.frame import Frame
 from pipeline.io.png import (
     disparity_to_png_values,
@@ -89,13 +89,11 @@ def project_points_to_pixels(
     Only points in front of the camera (z > min_depth_m) whose rounded pixel is inside the image;
     only image_candidates' points are divided out.
     """
-    projected = image[image_candidates(depth, image, width, height, min_depth_m)]
-    u_left = projected[:, 0] / projected[:, 2]
-    u = np.rint(u_left).astype(np.int64)
-    v = np.rint(projected[:, 1] / projected[:, 2]).astype(np.int64)
-    disparity = u_left - projected[:, 3] / projected[:, 4]
+    uvd = uvd_of_stereo_rows(image[image_candidates(depth, image, width, height, min_depth_m)])
+    u = np.rint(uvd[:, 0]).astype(np.int64)
+    v = np.rint(uvd[:, 1]).astype(np.int64)
     inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
-    return v[inside] * width + u[inside], disparity[inside]
+    return v[inside] * width + u[inside], uvd[inside, 2]
 
 
 def nearest_per_pixel(flat_index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:

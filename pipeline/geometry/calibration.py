@@ -109,13 +109,12 @@ class Calibration:
         return apply_affine(self.velo_to_rect[:3], points[:, :3])
 
     def velo_points_with_projections(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """points (N, 3+) velodyne m -> rect (N, 3) float64 m and image (N, 5) float64: the
-        homogeneous P2 @ [rect, 1] (3 columns) and rows 0 and 2 of P3 @ [rect, 1], so that u_left
-        = image[:, 0] / image[:, 2], v = image[:, 1] / image[:, 2] and u_right = image[:, 3] /
-        image[:, 4]. One (8, 3) @ (3, N) product of the composed transforms reads the scan once
-        (P @ R0 @ Tr, as the devkit writes the projection)."""
+        """points (N, 3+) velodyne m -> rect (N, 3) float64 m and image (N, 5) float64, the
+        homogeneous stereo_rows @ [rect, 1] (uvd_of_stereo_rows turns them into (u, v, d)). One
+        (8, 3) @ (3, N) product of the composed transforms reads the scan once (P @ R0 @ Tr, as
+        the devkit writes the projection)."""
         transform = self.velo_to_rect
-        rows = np.vstack([transform[:3], self.P2 @ transform, (self.P3 @ transform)[[0, 2]]])
+        rows = np.vstack([transform[:3], self.stereo_rows @ transform])
         product = apply_affine(rows, points[:, :3])
         return product[:, :3], product[:, 3:]
 
@@ -134,12 +133,17 @@ class Calibration:
         """rect (N, 3) m -> (N, 3) float64 velodyne m (the inverse of velo_points_to_rect)."""
         return apply_affine(np.linalg.inv(self.velo_to_rect)[:3], rect)
 
+    @property
+    def stereo_rows(self) -> np.ndarray:
+        """(5, 4) float64: the rows of P2 and rows 0 and 2 of P3, what a point's (u, v, d)
+        needs (uvd_of_stereo_rows)."""
+        return np.vstack([self.P2, self.P3[[0, 2]]])
+
     def project_rect_to_uvd(self, rect: np.ndarray) -> np.ndarray:
         """rect (..., 3) m -> (..., 3) float64 (u px, v px, d px) in image 2; points need z > 0."""
         rect = np.asarray(rect, dtype=np.float64)
-        u_left, v_left, _ = project(self.P2, rect)
-        u_right, _, _ = project(self.P3, rect)
-        return np.stack([u_left, v_left, u_left - u_right], axis=-1)
+        image = apply_affine(self.stereo_rows, rect.reshape(-1, 3))
+        return uvd_of_stereo_rows(image).reshape(rect.shape)
 
     def uvd_to_rect(self, uvd: np.ndarray) -> np.ndarray:
         """uvd (..., 3) (u px, v px, d px > 0) in image 2 -> (..., 3) float64 rect m.
@@ -183,6 +187,13 @@ def depth_from_disparity(
     return np.divide(fu * baseline, d, out=np.full_like(d, no_disparity), where=d > 0)
 
 
+def uvd_of_stereo_rows(image: np.ndarray) -> np.ndarray:
+    """image (N, 5) homogeneous Calibration.stereo_rows @ [X, 1] -> (N, 3) float64 (u px, v px,
+    d px) in image 2: u = a / w, v = b / w with (a, b, w) of P2, d = u - a' / w' with P3's."""
+    u_left = image[:, 0] / image[:, 2]
+    return np.stack([u_left, image[:, 1] / image[:, 2], u_left - image[:, 3] / image[:, 4]], axis=1)
+
+
 def project(P: np.ndarray, rect: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """P (3, 4), rect (..., 3) m -> u (...), v (...) px and the homogeneous w (...)."""
     rect = np.asarray(rect, dtype=np.float64)
@@ -198,8 +209,8 @@ def apply_affine(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
     Computed as (k, 3) @ (3, N) into a (k, N) buffer, returned as its (N, k) transpose (column
     j of the result is contiguous): the same values as the row-major product, about a third of
     the time of BLAS's (N, 3) @ (3, k) for a KITTI scan. A float32 scan is read as it is (numpy
-    casts inside the product), not copied to float64 first: 0.66 against 1.65 ms for a scan's
-    velodyne -> rect.
+    casts inside the product), not copied to float64 first: 0.44 against 0.95 ms (copy 0.59,
+    product 0.36) for a scan's velodyne -> rect, measured side by side.
     """
     matrix = np.asarray(matrix, dtype=np.float64)
     rows = np.empty((len(matrix), len(points)))
