@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.config import PipelineConfig
-from pipeline.geometry.boxes3d import points_in_boxes
+from pipeline.geometry.boxes3d import points_per_box
 from pipeline.io.frame import Frame
 
 NO_BOX = -1
@@ -30,10 +30,9 @@ def count_points_in_boxes(frame: Frame, rect: np.ndarray | None = None) -> np.nd
     if real.any():
         if rect is None:
             rect = frame.calib.velo_points_to_rect(frame.velodyne)
-        inside = points_in_boxes(
+        counts[real] = points_per_box(
             rect, labels.dimensions[real], labels.location[real], labels.rotation_y[real]
         )
-        counts[real] = inside.sum(axis=1)
     return counts
 
 

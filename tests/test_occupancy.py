@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pipeline.config import OccupancyConfig, PipelineConfig
-from pipeline.geometry.boxes3d import box_centers, points_in_boxes
+from pipeline.geometry.boxes3d import box_centers, points_in_boxes, points_per_box
 from pipeline.io.labels import parse_labels
 from schemas.occupancy import unpack_occupancy
 from stages import occupancy, uvd_boxes
@@ -116,6 +116,8 @@ def test_points_in_boxes_agrees_with_open3d() -> None:
         labels = frame.labels
         rect = frame.calib.velo_points_to_rect(frame.velodyne)
         inside = points_in_boxes(rect, labels.dimensions, labels.location, labels.rotation_y)
+        counts = points_per_box(rect, labels.dimensions, labels.location, labels.rotation_y)
+        assert counts.tolist() == inside.sum(axis=1).tolist()  # the stage's count, the same test
         centres = box_centers(labels.dimensions, labels.location)
         for n, kind in enumerate(labels.type):
             if kind == "DontCare":

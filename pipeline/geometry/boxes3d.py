@@ -102,19 +102,41 @@ def points_in_boxes(
     (a frame has tens) with a cheap bird's-eye radius test first keeps this linear in M.
     """
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    hits = _points_in_each_box(points, dimensions, location, rotation_y)
+    inside = np.zeros((len(hits), len(points)), dtype=bool)
+    for n, indices in enumerate(hits):
+        inside[n, indices] = True
+    return inside
+
+
+def points_per_box(
+    points: np.ndarray, dimensions: np.ndarray, location: np.ndarray, rotation_y: np.ndarray
+) -> np.ndarray:
+    """points (M, 3) rect m; boxes as in box_corners -> (N,) int64 points inside each box
+    (closed), as points_in_boxes finds them, without its (N, M) mask (summing it cost 0.3 ms of
+    a 127,000-point scan)."""
+    hits = _points_in_each_box(points, dimensions, location, rotation_y)
+    return np.array([len(indices) for indices in hits], dtype=np.int64)
+
+
+def _points_in_each_box(
+    points: np.ndarray, dimensions: np.ndarray, location: np.ndarray, rotation_y: np.ndarray
+) -> list[np.ndarray]:
+    """points (M, 3) rect m; boxes as in box_corners -> for each box, (k,) int64 indices of the
+    points inside it (closed)."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     dimensions = np.asarray(dimensions, dtype=np.float64).reshape(-1, 3)
     location = np.asarray(location, dtype=np.float64).reshape(-1, 3)
     rotation_y = np.asarray(rotation_y, dtype=np.float64).reshape(-1)
-    inside = np.zeros((len(dimensions), len(points)), dtype=bool)
     # A float32 copy of x and z makes the coarse bird's-eye test cheap; the exact test is float64.
+    # The z band is tested on the whole scan and x only on the band's points: a box's band holds a
+    # small part of the scan, so this costs half of testing both on every point.
     coarse_x, coarse_z = points[:, 0].astype(np.float32), points[:, 2].astype(np.float32)
-    boxes = zip(dimensions, location, rotation_y, strict=True)
-    for n, ((h, w, length), origin, yaw) in enumerate(boxes):
+    hits = []
+    for (h, w, length), origin, yaw in zip(dimensions, location, rotation_y, strict=True):
         radius = np.float32(np.hypot(length, w) / 2 + _COARSE_MARGIN_M)
-        near = np.flatnonzero(
-            (np.abs(coarse_x - np.float32(origin[0])) <= radius)
-            & (np.abs(coarse_z - np.float32(origin[2])) <= radius)
-        )
+        band = np.flatnonzero(np.abs(coarse_z - np.float32(origin[2])) <= radius)
+        near = band[np.abs(coarse_x[band] - np.float32(origin[0])) <= radius]
         local = to_box_frame(points[near], origin, yaw)
         hit = (
             (np.abs(local[:, 0]) <= length / 2)
@@ -122,8 +144,8 @@ def points_in_boxes(
             & (local[:, 1] >= -h)
             & (np.abs(local[:, 2]) <= w / 2)
         )
-        inside[n, near[hit]] = True
-    return inside
+        hits.append(near[hit])
+    return hits
 
 
 def projected_boxes_2d(calib: Calibration, corners: np.ndarray) -> np.ndarray:
