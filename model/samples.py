@@ -29,7 +29,6 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
-import cv2
 import numpy as np
 
 from model.batch import IGNORED, IMAGE_MEAN, IMAGE_STD, POSITIVE
@@ -38,7 +37,7 @@ from model.rows import FrameRow, uses_dense_truth
 from pipeline.config import PipelineConfig
 from pipeline.geometry.anchors import AnchorIndex
 from pipeline.geometry.uvd import pad_disparity
-from pipeline.io.png import decode_disparity_png, decode_png
+from pipeline.io.png import decode_disparity_png, decode_rgb_png
 
 #: Full (eval) images are padded at the bottom and right to a multiple of this, px (PSMNet
 #: downsamples four times by two).
@@ -54,22 +53,20 @@ PIXEL_HALF = 0.5
 
 _SCALE = (1.0 / (PIXEL_MAX * np.asarray(IMAGE_STD, dtype=np.float32))).astype(np.float32)
 _BIAS = -np.asarray(IMAGE_MEAN, dtype=np.float32) / np.asarray(IMAGE_STD, dtype=np.float32)
-#: OpenCV decodes colour as BGR: the BGR channel of each RGB channel.
-_RGB_FROM_BGR = (2, 1, 0)
 
 
 def _image(png: bytes, where: str, offset: tuple[int, int], size: tuple[int, int]) -> np.ndarray:
     """Colour PNG -> (3, H, W) float32 normalised RGB of the crop at offset (du, dv) px, zeros
     where the crop leaves the image."""
     du, dv = offset
-    region = decode_png(png, where, cv2.IMREAD_COLOR)[dv : dv + size[0], du : du + size[1]]
+    region = decode_rgb_png(png, where)[dv : dv + size[0], du : du + size[1]]
     out = np.zeros((3, *size), dtype=np.float32)
     h, w = region.shape[:2]
-    # One colour plane at a time, written in place: normalising the interleaved BGR crop and
+    # One colour plane at a time, written in place: normalising the interleaved crop and
     # transposing it took 4.7 ms a full-preset crop, this 0.3 ms (the same float32 values).
-    for channel, bgr_channel in enumerate(_RGB_FROM_BGR):
+    for channel in range(out.shape[0]):
         plane = out[channel, :h, :w]
-        np.multiply(region[..., bgr_channel], _SCALE[channel], out=plane)
+        np.multiply(region[..., channel], _SCALE[channel], out=plane)
         plane += _BIAS[channel]
     return out
 

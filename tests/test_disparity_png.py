@@ -7,11 +7,14 @@ import cv2
 import numpy as np
 import pytest
 
+from pipeline.io.errors import InputError
 from pipeline.io.png import (
     MAX_STORABLE_DISPARITY,
     MIN_STORABLE_DISPARITY,
     check_png_chunks,
     decode_disparity_png,
+    decode_disparity_values,
+    decode_rgb_png,
     disparity_to_png_values,
     encode_disparity_png,
     encode_uint16_png,
@@ -19,6 +22,10 @@ from pipeline.io.png import (
     png_values_to_disparity,
     storable_disparity,
 )
+from pipeline.testdata import SAMPLE_KITTI_OBJECT
+
+#: The repository's sample data (tests/data): KITTI, KITTI raw and Scene Flow PNGs.
+SAMPLE_DATA = SAMPLE_KITTI_OBJECT.parents[1]
 
 
 def test_constants_are_kittis() -> None:
@@ -81,3 +88,39 @@ def test_our_uint16_png_writer_decodes_exactly_with_libpng(shape: tuple[int, int
     np.testing.assert_array_equal(cv2.imdecode(np.frombuffer(data, np.uint8), -1), values)
     with pytest.raises(ValueError, match="uint16"):
         encode_uint16_png(values.astype(np.int32))
+
+
+def test_fast_decodes_equal_opencvs() -> None:
+    """decode_rgb_png (imagecodecs' libpng for 8-bit RGB) and the 16-bit grey fast path give
+    OpenCV's arrays; other kinds (grey, RGBA, 16-bit colour) go through OpenCV's IMREAD_COLOR."""
+    images = sorted(SAMPLE_DATA.rglob("*.png"))
+    assert len(images) >= 6
+    for path in images:
+        data = path.read_bytes()
+        expected = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+        np.testing.assert_array_equal(decode_rgb_png(data, path), expected, err_msg=str(path))
+    rng = np.random.default_rng(0)
+    for array in (rng.integers(0, 256, (9, 13), dtype=np.uint8),
+                  rng.integers(0, 256, (9, 13, 4), dtype=np.uint8),
+                  rng.integers(0, 65536, (9, 13, 3), dtype=np.uint16)):  # fmt: skip
+        data = cv2.imencode(".png", array)[1].tobytes()
+        expected = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+        np.testing.assert_array_equal(decode_rgb_png(data, "made.png"), expected)
+    values = rng.integers(0, 65536, (40, 57), dtype=np.uint16)
+    values[rng.random(values.shape) < 0.7] = 0
+    for data in (encode_uint16_png(values), cv2.imencode(".png", values)[1].tobytes()):
+        np.testing.assert_array_equal(decode_disparity_values(data, "map.png"), values)
+
+
+@pytest.mark.parametrize("cut", ["half", "flipped"])
+def test_fast_decodes_name_the_file_of_a_corrupt_png(cut: str) -> None:
+    image = (SAMPLE_DATA / "kitti/object/training/image_2/000000.png").read_bytes()
+    grey = encode_uint16_png(np.arange(4000, dtype=np.uint16).reshape(40, 100))
+    for decode, good in ((decode_rgb_png, image), (decode_disparity_values, grey)):
+        bad = bytearray(good)
+        if cut == "half":
+            del bad[len(bad) // 2 :]
+        else:
+            bad[len(bad) // 2] ^= 0xFF
+        with pytest.raises(InputError, match="broken.png"):
+            decode(bytes(bad), "broken.png")

@@ -18,6 +18,7 @@ import struct
 from pathlib import Path
 
 import cv2
+import imagecodecs
 import numpy as np
 from isal import isal_zlib
 
@@ -41,6 +42,8 @@ _NO_FILTER = 0
 _IHDR_END = 24  # signature (8) + chunk length (4) + "IHDR" (4) + width (4) + height (4)
 _CHUNK_OVERHEAD = 12  # length (4) + type (4) + CRC (4)
 _CHUNK_HEAD = struct.Struct(">I4s")  # a chunk's length and type
+_IHDR_KIND = slice(24, 26)  # bit depth and colour type, after width and height
+_RGB8, _GREY16 = bytes([8, 2]), bytes([16, 0])  # (bit depth, colour type) of the fast decodes
 _CHUNK_CRC = struct.Struct(">I")
 
 
@@ -86,6 +89,22 @@ def decode_png(data: bytes, path: str | Path, flags: int = cv2.IMREAD_UNCHANGED)
     if image is None:
         raise InputError(path, "PNG does not decode (corrupt or truncated)")
     return image
+
+
+def decode_rgb_png(data: bytes, path: str | Path) -> np.ndarray:
+    """Colour PNG bytes -> (H, W, 3) uint8 RGB (grey, alpha and 16-bit PNGs converted as OpenCV's
+    IMREAD_COLOR does); InputError if corrupt."""
+    if data[_IHDR_KIND] == _RGB8:
+        return _fast_decode(data, path)
+    return decode_png(data, path, cv2.IMREAD_COLOR)[..., ::-1]
+
+
+def _fast_decode(data: bytes, path: str | Path) -> np.ndarray:
+    """PNG bytes of an 8-bit RGB or 16-bit grey image -> its array, by imagecodecs' libpng."""
+    try:
+        return imagecodecs.png_decode(data)
+    except (imagecodecs.PngError, ValueError):
+        raise InputError(path, "PNG does not decode (corrupt or truncated)") from None
 
 
 def storable_disparity(disparity: np.ndarray) -> np.ndarray:
@@ -154,7 +173,7 @@ def decode_disparity_png(data: bytes, path: str | Path = "<disparity png>") -> n
 def decode_disparity_values(data: bytes, path: str | Path = "<disparity png>") -> np.ndarray:
     """KITTI uint16 disparity PNG bytes -> (H, W) uint16 values round(256 d), 0 = no measurement
     (what counting valid pixels needs: no float map)."""
-    image = decode_png(data, path)
+    image = _fast_decode(data, path) if data[_IHDR_KIND] == _GREY16 else decode_png(data, path)
     if image.dtype != np.uint16 or image.ndim != 2:
         raise InputError(
             path, f"disparity PNG must be 16-bit grey, got {image.dtype} {image.shape}"
