@@ -22,6 +22,7 @@ from pipeline.io.png import (
     png_values_to_disparity,
     storable_disparity,
 )
+from pipeline.io.png import _chunk as png_chunk
 from pipeline.testdata import SAMPLE_KITTI_OBJECT
 
 #: The repository's sample data (tests/data): KITTI, KITTI raw and Scene Flow PNGs.
@@ -106,9 +107,17 @@ def test_fast_decodes_equal_opencvs() -> None:
         data = cv2.imencode(".png", array)[1].tobytes()
         expected = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
         np.testing.assert_array_equal(decode_rgb_png(data, "made.png"), expected)
+        # A tRNS chunk (after IHDR) makes libpng expand RGB to RGBA: OpenCV's path then.
+        if array.ndim == 2 or array.shape[2] == 3:
+            transparent = png_chunk(b"tRNS", bytes(6 if array.ndim == 3 else 2))
+            with_alpha = data[:33] + transparent + data[33:]
+            expected = cv2.imdecode(np.frombuffer(with_alpha, np.uint8), cv2.IMREAD_COLOR)
+            np.testing.assert_array_equal(decode_rgb_png(with_alpha, "t.png"), expected[..., ::-1])
     values = rng.integers(0, 65536, (40, 57), dtype=np.uint16)
     values[rng.random(values.shape) < 0.7] = 0
-    for data in (encode_uint16_png(values), cv2.imencode(".png", values)[1].tobytes()):
+    ours = encode_uint16_png(values)
+    with_alpha = ours[:33] + png_chunk(b"tRNS", bytes(2)) + ours[33:]
+    for data in (ours, cv2.imencode(".png", values)[1].tobytes(), with_alpha):
         np.testing.assert_array_equal(decode_disparity_values(data, "map.png"), values)
 
 

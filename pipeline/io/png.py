@@ -95,7 +95,9 @@ def decode_rgb_png(data: bytes, path: str | Path) -> np.ndarray:
     """Colour PNG bytes -> (H, W, 3) uint8 RGB (grey, alpha and 16-bit PNGs converted as OpenCV's
     IMREAD_COLOR does); InputError if corrupt."""
     if data[_IHDR_KIND] == _RGB8:
-        return _fast_decode(data, path)
+        image = _fast_decode(data, path)
+        if image.ndim == 3 and image.shape[2] == 3:  # not expanded (a tRNS chunk gives RGBA)
+            return image
     return decode_png(data, path, cv2.IMREAD_COLOR)[..., ::-1]
 
 
@@ -173,7 +175,9 @@ def decode_disparity_png(data: bytes, path: str | Path = "<disparity png>") -> n
 def decode_disparity_values(data: bytes, path: str | Path = "<disparity png>") -> np.ndarray:
     """KITTI uint16 disparity PNG bytes -> (H, W) uint16 values round(256 d), 0 = no measurement
     (what counting valid pixels needs: no float map)."""
-    image = _fast_decode(data, path) if data[_IHDR_KIND] == _GREY16 else decode_png(data, path)
+    image = _fast_decode(data, path) if data[_IHDR_KIND] == _GREY16 else None
+    if image is None or image.ndim != 2:  # other kinds, or expanded (a tRNS chunk gives grey-alpha)
+        image = decode_png(data, path)
     if image.dtype != np.uint16 or image.ndim != 2:
         raise InputError(
             path, f"disparity PNG must be 16-bit grey, got {image.dtype} {image.shape}"
