@@ -9,8 +9,11 @@
   raylet's last log lines) stays out of the terminal unless the "pipeline" logger is at INFO
   (`-v`); Ray's session logs keep all of it.
 Each writes through the same atomic shard writer, so the output is byte-identical whatever ran
-it. The run holds OUT/.lock, removes a killed run's temporaries first, rewrites the manifest
-after every shard, and writes _SUCCESS last (not when a stage failed: see pipeline.runner).
+it. Locally (serial or pool) a shard's closing fsync and rename run on a thread of this process
+while the next shard is built (pipeline.io.shards.finish_shard), and a shard enters the manifest
+only once they are done; Ray workers, which may sit on other machines, finish their own. The run
+holds OUT/.lock, removes a killed run's temporaries first, rewrites the manifest after every
+shard, and writes _SUCCESS last (not when a stage failed: see pipeline.runner).
 
 Frames lost to a stage's bug are listed, with tracebacks, in OUT/errors.jsonl and counted apart
 (RunSummary.frames_failed). An OUT that cannot take the output (full, read-only, not writable)
@@ -26,7 +29,7 @@ import os
 import sys
 import time
 from collections.abc import Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from contextlib import ExitStack, closing, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,7 +47,7 @@ from pipeline.io.manifest import (
     write_manifest,
     write_quarantine,
 )
-from pipeline.io.shards import OutputError, load_arrow_conversion, output_problem
+from pipeline.io.shards import OutputError, finish_shard, load_arrow_conversion, output_problem
 from pipeline.runner import SHARDS_FOLDER, ShardOutcome, build_shard_task, plan_shards
 from schemas.frames import SCHEMA_VERSION
 
@@ -110,8 +113,44 @@ def _serial(tasks, previous, config, out_dir, options, bar) -> Iterator[ShardOut
             previous.get(task.relative_path),
             options.force,
             on_frame=lambda: bar.update(1),
+            durable=False,
         )
         yield outcome
+
+
+def _durable_in_order(outcomes: Iterator[ShardOutcome]) -> Iterator[ShardOutcome]:
+    """The outcomes of an executor whose shards are left pending, each once its shard is
+    durable and in place: finish_shard runs on a thread while the next outcome is made (the
+    next shard built), so its fsync's wait for the device overlaps that work. When making the
+    next one fails, the shard finished before it is still reported (its manifest entry is
+    kept), then the error raised."""
+    finishing = ThreadPoolExecutor(max_workers=1, thread_name_prefix="finish-shard")
+    # closing: the executor stops at once on an error, as the run's own closing asks.
+    with closing(outcomes), finishing as finisher:
+        waiting: tuple[ShardOutcome, Future | None] | None = None
+        while True:
+            try:
+                outcome = next(outcomes)
+            except StopIteration:
+                break
+            except BaseException:
+                if waiting is not None:
+                    yield _when_durable(*waiting)
+                raise
+            pending = outcome.pending
+            future = finisher.submit(finish_shard, pending) if pending is not None else None
+            if waiting is not None:
+                yield _when_durable(*waiting)
+            waiting = (outcome, future)
+        if waiting is not None:
+            yield _when_durable(*waiting)
+
+
+def _when_durable(outcome: ShardOutcome, finishing: Future | None) -> ShardOutcome:
+    """The outcome once its shard's finish_shard has returned (its error raised here)."""
+    if finishing is not None:
+        finishing.result()
+    return outcome
 
 
 def _process_pool(tasks, previous, config, out_dir, options, bar) -> Iterator[ShardOutcome]:
@@ -125,6 +164,7 @@ def _process_pool(tasks, previous, config, out_dir, options, bar) -> Iterator[Sh
                 out_dir,
                 previous.get(task.relative_path),
                 options.force,
+                durable=False,
             ): task
             for task in tasks
         }
@@ -211,6 +251,13 @@ def _ray(tasks, previous, config, out_dir, options, bar) -> Iterator[ShardOutcom
                 ray.cancel(ref)
 
 
+def _executor_outcomes(executor, tasks, previous, config, out_dir, options, bar):
+    """The executor's outcomes, each once its shard is durable (local executors leave them
+    pending: _durable_in_order)."""
+    outcomes = executor(tasks, previous, config, out_dir, options, bar)
+    return outcomes if executor is _ray else _durable_in_order(outcomes)
+
+
 class OutputFolderError(Exception):
     """OUT cannot take the output: one line naming OUT, the file and what is wrong."""
 
@@ -278,7 +325,9 @@ def _run(
         with (
             tqdm(total=len(refs), unit="frame", disable=not show, desc="stages") as bar,
             # closing: on an error the executor stops at once and starts no further shard.
-            closing(executor(tasks, previous, config, out_dir, options, bar)) as run,
+            closing(
+                _executor_outcomes(executor, tasks, previous, config, out_dir, options, bar)
+            ) as run,
         ):
             for outcome in run:
                 outcomes.append(outcome)

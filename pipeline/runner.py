@@ -3,7 +3,9 @@
 The unit of work is a shard: a fixed list of frames taken from the sorted frame ids of one split,
 so shard names and contents never depend on timing or on the order files were listed in.
 `build_shard_task` is a plain function of picklable arguments, so a process pool or a Ray task
-can run it; everything it writes goes through the atomic shard writer.
+can run it; everything it writes goes through the atomic shard writer. With durable=False the
+shard is left for pipeline.io.shards.finish_shard (ShardOutcome.pending), which the engine runs
+while the next shard is built.
 
 A frame whose files are bad (InputError) is quarantined: bad data. Any other exception while a
 frame is read, staged or turned into a row is a bug: the frame is left out of its shard and an
@@ -34,7 +36,7 @@ from pipeline.io.manifest import (
 )
 from pipeline.io.manifest import inputs_hash as compute_inputs_hash
 from pipeline.io.rows import frame_row
-from pipeline.io.shards import ShardWriter
+from pipeline.io.shards import PendingShard, ShardWriter
 from schemas.frames import SCHEMA_VERSION
 from stages import STAGES
 
@@ -69,6 +71,7 @@ class ShardOutcome:
     entry: ShardEntry
     skipped: bool
     seconds: float
+    pending: PendingShard | None = None  # built with durable=False: not yet fsynced nor renamed
 
 
 def plan_shards(refs: Iterable[FrameRef], frames_per_shard: int) -> list[ShardTask]:
@@ -159,15 +162,17 @@ def build_shard_task(
     previous: ShardEntry | None = None,
     force: bool = False,
     on_frame: Callable[[], None] | None = None,
+    durable: bool = True,
 ) -> ShardOutcome:
-    """Build one shard, or keep it when `previous` says it is current; bad frames quarantined.
+    """Build one shard, or keep it when `previous` says it is current; bad frames quarantined;
+    durable=False leaves a built shard pending (the module docstring).
 
     Numeric libraries run single-threaded here: parallelism comes from running shards side by
     side, and a multi-threaded BLAS in every worker oversubscribes the cores (two workers ran
     slower than one on a 2-core machine).
     """
     with threadpool_limits(limits=1):
-        return _build_shard(task, config, out_dir, previous, force, on_frame)
+        return _build_shard(task, config, out_dir, previous, force, on_frame, durable)
 
 
 def _build_shard(
@@ -177,6 +182,7 @@ def _build_shard(
     previous: ShardEntry | None,
     force: bool,
     on_frame: Callable[[], None] | None,
+    durable: bool,
 ) -> ShardOutcome:
     start = time.perf_counter()
     config_hash = config.config_hash(SCHEMA_VERSION)
@@ -190,7 +196,8 @@ def _build_shard(
     objects = 0
     path = task.path(out_dir)
     # The inputs hash is of the bytes the readers read (pipeline.io.digests), not a second read.
-    with ShardWriter(path, config) as writer, recording_input_digests() as digests:
+    writer = ShardWriter(path, config, durable)
+    with writer, recording_input_digests() as digests:
         for ref in task.frames:
             result = _frame_result(ref, config)
             if isinstance(result, QuarantineRecord):
@@ -210,11 +217,11 @@ def _build_shard(
         frames=tuple(ref.source for ref in task.frames),
         rows=writer.rows_written,
         objects=objects,
-        bytes=path.stat().st_size,
+        bytes=writer.size,
         xxh3_128=writer.digest,
         config_hash=config_hash,
         inputs_hash=inputs,
         quarantined=tuple(quarantined),
         errors=tuple(errors),
     )
-    return ShardOutcome(entry, False, time.perf_counter() - start)
+    return ShardOutcome(entry, False, time.perf_counter() - start, writer.pending)

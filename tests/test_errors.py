@@ -20,6 +20,7 @@ import pickle
 import shutil
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -27,12 +28,18 @@ from pathlib import Path
 import pytest
 
 import stages.object_points
-from pipeline import cli
+from pipeline import cli, engine
 from pipeline.config import PipelineConfig, ShardConfig
 from pipeline.engine import OutputFolderError, RunOptions, run_pipeline
 from pipeline.io import shards
 from pipeline.io.kitti import discover_frames
-from pipeline.io.manifest import ERRORS_NAME, MANIFEST_NAME, QUARANTINE_NAME, SUCCESS_NAME
+from pipeline.io.manifest import (
+    ERRORS_NAME,
+    MANIFEST_NAME,
+    QUARANTINE_NAME,
+    SUCCESS_NAME,
+    ShardEntry,
+)
 from pipeline.io.shards import OutputError
 from pipeline.testdata import make_stereo_dataset
 from tests.conftest import PROJECT_ROOT
@@ -44,6 +51,7 @@ SHARD_FLAGS = ["--frames-per-shard", "1", "--row-group-frames", "1", "--workers"
 FRAMES = 4
 SMALL_DEVICE = "3m"
 BROKEN_FRAME = "000002"
+SLOW_FSYNC_S = 0.3
 
 
 def _outputs(out: Path) -> dict[str, bytes]:
@@ -230,6 +238,74 @@ def test_small_files_on_a_full_device_say_their_size_and_leave_no_temporary(
         filler.unlink()
         shards.atomic_write_bytes(manifest, b"x" * 10_000)  # room again: written
         assert manifest.read_bytes() == b"x" * 10_000
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_shard_is_listed_only_once_fsynced_and_in_place(
+    dataset: Path, clean_run: dict[str, bytes], tmp_path: Path, monkeypatch, workers: int
+) -> None:
+    """Local runs leave a shard's fsync and rename to a thread of the run's process, while the
+    next shard is built: the manifest lists a shard only after its temporary was fsynced (here,
+    in this process) and renamed into place. A slow device (each shard's fsync 0.3 s) makes a
+    manifest written too early visible."""
+    synced: list[str] = []
+    real_fsync = os.fsync
+
+    def fsync(fd: int) -> None:
+        name = Path(os.readlink(f"/proc/self/fd/{fd}")).name
+        if ".parquet.tmp-" in name:
+            time.sleep(SLOW_FSYNC_S)
+        real_fsync(fd)
+        synced.append(name)
+
+    real_write_manifest = engine.write_manifest
+    listed: list[str] = []
+
+    def write_manifest(shards_dir: Path, entries, config_hash: str) -> None:
+        entries: list[ShardEntry] = list(entries)
+        for entry in entries:
+            final = shards_dir / entry.path
+            assert final.read_bytes() == clean_run[f"shards/{entry.path}"], entry.path
+            assert any(name.startswith(f".{final.name}.tmp-") for name in synced), entry.path
+        listed.extend(e.path for e in entries)
+        real_write_manifest(shards_dir, entries, config_hash)
+
+    monkeypatch.setattr(shards.os, "fsync", fsync)
+    monkeypatch.setattr(engine, "write_manifest", write_manifest)
+    out = tmp_path / "out"
+    summary = run_pipeline(discover_frames(dataset), out, CONFIG, RunOptions(workers=workers))
+    assert summary.shards_built == FRAMES and len(set(listed)) == FRAMES
+    assert _outputs(out) == clean_run
+
+
+def test_a_device_full_only_at_the_closing_fsync_ends_the_run_the_same(
+    dataset: Path, clean_run: dict[str, bytes], tmp_path: Path, monkeypatch
+) -> None:
+    """Some file systems (NFS, quotas) refuse bytes only at fsync, which runs on the finishing
+    thread: one OutputFolderError naming the shard and its size, nothing partial, the shard
+    before it kept in the manifest, and a rerun completes."""
+    shard = "shards/training/training-00001.parquet"
+    real_fsync = os.fsync
+
+    def fsync(fd: int) -> None:
+        if Path(os.readlink(f"/proc/self/fd/{fd}")).name.startswith(".training-00001.parquet"):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real_fsync(fd)
+
+    monkeypatch.setattr(shards.os, "fsync", fsync)
+    out = tmp_path / "out"
+    with pytest.raises(OutputFolderError) as error:
+        run_pipeline(discover_frames(dataset), out, CONFIG, RunOptions(workers=1))
+    message = str(error.value)
+    assert message.startswith(f"OUT {out} cannot take the output: writing {shard}")
+    assert f"it needs {shards.format_size(len(clean_run[shard]))}" in message
+    _assert_nothing_partial(out, clean_run)
+    manifest = json.loads((out / "shards" / MANIFEST_NAME).read_text())
+    assert [e["path"] for e in manifest["shards"]] == ["training/training-00000.parquet"]
+    monkeypatch.undo()
+    summary = run_pipeline(discover_frames(dataset), out, CONFIG, RunOptions(workers=1))
+    assert (summary.shards_skipped, summary.shards_built) == (1, 3)
+    assert _outputs(out) == clean_run
 
 
 def test_output_error_crosses_process_pools() -> None:

@@ -12,6 +12,12 @@ device fills in the middle of a shard, the writer goes on measuring without stor
 says how large the whole shard is.
 
 The shard's content digest (pipeline.io.digests) is taken from the bytes as they are written.
+
+A writer opened with durable=False leaves the finished temporary unsynced and un-renamed and
+says so in `pending` (PendingShard); finish_shard then makes it durable and renames it, on
+another thread or in another process of the same machine. The engine does this so that a
+shard's closing fsync, a wait for the device of about 40 ms a 32-frame KITTI shard, overlaps the
+next shard's work; a shard is reported only once finish_shard has returned.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import errno
 import json
 import os
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -257,18 +264,51 @@ class _MeasuringFile:
             os.close(self._fd)
 
 
+@dataclass(frozen=True)
+class PendingShard:
+    """A finished shard's temporary, written but neither fsynced nor renamed (ShardWriter with
+    durable=False): finish_shard completes it."""
+
+    temporary: Path
+    path: Path
+    size: int  # bytes
+
+
+def finish_shard(pending: PendingShard) -> None:
+    """fsync a pending shard, rename it into place and fsync its folder, as a durable writer does
+    on closing; OutputError (and the temporary removed) when the device refuses."""
+    try:
+        fd = os.open(pending.temporary, os.O_RDONLY)  # fsync syncs the file, whoever wrote it
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(pending.temporary, pending.path)
+        fsync_directory(pending.path.parent)
+    except OSError as error:
+        with contextlib.suppress(OSError):
+            pending.temporary.unlink(missing_ok=True)
+        output_error = _as_output_error(pending.path, error, pending.size)
+        if output_error is None:
+            raise
+        raise output_error from None
+
+
 class ShardWriter:
     """Stream frame rows into one shard file, a row group at a time, and rename it into place.
 
     Memory holds at most one row group of rows. Leaving the `with` block on an exception deletes
     the temporary and leaves no file under the real name. A full device raises OutputError on
     leaving the block, with the size the whole shard needed; a read-only or unwritable folder
-    raises it at once.
+    raises it at once. With durable=False a finished shard is left as `pending` (the module
+    docstring) for finish_shard.
     """
 
-    def __init__(self, path: Path, config: PipelineConfig) -> None:
+    def __init__(self, path: Path, config: PipelineConfig, durable: bool = True) -> None:
         self.path = path
         self.rows_written = 0
+        self.durable = durable
+        self.pending: PendingShard | None = None  # set on closing when not durable
         self._schema = frame_schema(config)
         self._row_group_frames = config.shards.row_group_frames
         self._buffer: list[dict[str, Any]] = []
@@ -295,6 +335,11 @@ class ShardWriter:
             use_dictionary=False,
             write_statistics=with_statistics,
         )
+
+    @property
+    def size(self) -> int:
+        """Bytes of the shard written so far (the finished file's size, once closed)."""
+        return self._file.size
 
     @property
     def digest(self) -> str:
@@ -333,11 +378,14 @@ class ShardWriter:
                     # A writer left open would write to the closed file when collected.
                     self._close_quietly()
                     raise
-                self._file.fsync()
+                if self.durable:
+                    self._file.fsync()
                 self._file.close()
-                if not self._file.full:
+                if not self._file.full and self.durable:
                     os.replace(self._tmp, self.path)
                     fsync_directory(self.path.parent)
+                elif not self._file.full:
+                    self.pending = PendingShard(self._tmp, self.path, self._file.size)
             else:
                 self._close_quietly()
         except OSError as error:
@@ -347,7 +395,8 @@ class ShardWriter:
             raise output_error from None
         finally:
             self._file.close()
-            self._tmp.unlink(missing_ok=True)
+            if self.pending is None:
+                self._tmp.unlink(missing_ok=True)
         if exc_type is None and self._file.full:
             raise OutputError(self.path, _full_disk_problem(self.path.parent, self._file.size))
 
