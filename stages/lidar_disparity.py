@@ -55,6 +55,8 @@ class SparseDisparity:
 #: float64 rounding (about 1e-13 px); the margin only makes "never drops a point the projection
 #: keeps" independent of that rounding.
 PREFILTER_MARGIN_PX = 1.0
+#: The key of the sparse map's pixels (lidar_pixels) that later stages read in upstream.
+LIDAR_PIXELS_KEY = "_lidar_pixels"
 #: Half a pixel: the rounded pixel u is inside [0, W - 1] when u lies in [-0.5, W - 0.5].
 _HALF_PIXEL = 0.5
 
@@ -157,16 +159,31 @@ def sparse_disparity_of_projections(
 
 
 def run(frame: Frame, config: PipelineConfig, upstream: Mapping[str, Any]) -> dict[str, Any]:
-    """Columns disparity_png, num_lidar_in_image, num_lidar_pixels; in memory _disparity (the
-    stored map, (H, W) float32 px) and _rect_points (the whole scan in rect, (M, 3) m)."""
+    """Columns disparity_png, num_lidar_in_image, num_lidar_pixels; in memory _lidar_pixels (the
+    stored map's pixels, lidar_pixels) and _rect_points (the whole scan in rect, (M, 3) m)."""
     rect, image = frame.calib.velo_points_with_projections(frame.velodyne)
     sparse = sparse_disparity_of_projections(
         rect[:, 2], image, frame.width, frame.height, config.lidar
     )
+    pixels = lidar_pixels(sparse.stored)
     return {
         "disparity_png": encode_uint16_png(sparse.stored),
         "num_lidar_in_image": sparse.num_in_image,
-        "num_lidar_pixels": int(np.count_nonzero(sparse.stored)),
-        "_disparity": sparse.disparity,
+        "num_lidar_pixels": len(pixels),
+        LIDAR_PIXELS_KEY: pixels,
         "_rect_points": rect,
     }
+
+
+def lidar_pixels(disparity: np.ndarray) -> np.ndarray:
+    """disparity (H, W) float px or uint16 KITTI PNG values, 0 = none -> (M, 3) float64 (u px,
+    v px, d px) of its valid pixels in row-major order (sorted by v, then u), d as the PNG holds
+    it (png_values_to_disparity) for PNG values. What the later stages read as _lidar_pixels: the
+    map's few percent of valid pixels, found once here rather than by each reader."""
+    values = np.asarray(disparity).reshape(-1)
+    flat = np.flatnonzero(values > 0)  # a 1D search: several times faster than a 2D np.nonzero
+    points = np.empty((len(flat), 3))
+    points[:, 1], points[:, 0] = np.divmod(flat, disparity.shape[1])
+    found = values[flat]
+    points[:, 2] = png_values_to_disparity(found) if found.dtype == np.uint16 else found
+    return points

@@ -3,8 +3,9 @@
 The box is the object's unpadded uvd_min .. uvd_max (stages.uvd_boxes), closed on every side.
 R = OccupancyConfig.resolution; cells are in axis order (d, v, u); along each axis a value x
 falls in cell floor((x - min) / (max - min) * R), the max face in cell R - 1. LiDAR pixels are
-the nonzero entries of upstream["_disparity"] ((H, W) float32 px, 0 = no measurement): the pixel
-in row v, column u is the point (u, v, d) with d its value (pixel centres at integer u, v).
+upstream["_lidar_pixels"] (stages.lidar_disparity.lidar_pixels: (M, 3) (u, v, d) px of the
+sparse map's valid pixels, sorted by v): the pixel in row v, column u is the point (u, v, d)
+(pixel centres at integer u, v).
 
 | key                      | type             | per object | meaning                              |
 |--------------------------|------------------|------------|--------------------------------------|
@@ -31,17 +32,15 @@ import numpy as np
 from pipeline.config import PipelineConfig
 from pipeline.io.frame import Frame
 from schemas.occupancy import pack_occupancy
+from stages.lidar_disparity import LIDAR_PIXELS_KEY
 from stages.uvd_boxes import read_upstream
-
-#: The key of the sparse LiDAR disparity map that an earlier stage leaves in upstream.
-DISPARITY_KEY = "_disparity"
 
 
 def run(frame: Frame, config: PipelineConfig, upstream: Mapping[str, Any]) -> dict[str, Any]:
     """The per-object occupancy RoIs of the module docstring."""
     count = len(frame.labels)
     uvd_min, uvd_max, in_volume = read_upstream(upstream, count)
-    points = lidar_pixels(_read_disparity(upstream, frame))
+    points = _read_pixels(upstream, frame)
     resolution = config.occupancy.resolution
     occupancy: list[bytes | None] = [None] * count
     rois: list[np.ndarray | None] = [None] * count
@@ -57,17 +56,6 @@ def run(frame: Frame, config: PipelineConfig, upstream: Mapping[str, Any]) -> di
         "objects.occupancy_points": inside_counts,
         "objects.disparity_roi": rois,
     }
-
-
-def lidar_pixels(disparity: np.ndarray) -> np.ndarray:
-    """disparity (H, W) px, 0 = none -> (M, 3) float64 (u px, v px, d px) of the valid pixels, in
-    row-major order (sorted by v)."""
-    values = np.asarray(disparity).reshape(-1)
-    flat = np.flatnonzero(values > 0)  # a 1D search: several times faster than a 2D np.nonzero
-    points = np.empty((len(flat), 3))
-    points[:, 1], points[:, 0] = np.divmod(flat, disparity.shape[1])
-    points[:, 2] = values[flat]
-    return points
 
 
 def occupancy_grid(
@@ -120,13 +108,20 @@ def _in_uv_box(points: np.ndarray, uvd_min: np.ndarray, uvd_max: np.ndarray) -> 
     )
 
 
-def _read_disparity(upstream: Mapping[str, Any], frame: Frame) -> np.ndarray:
-    """upstream -> the (H, W) disparity map px; ValueError naming a missing or bad map."""
-    if DISPARITY_KEY not in upstream:
-        raise ValueError(f"upstream lacks {DISPARITY_KEY!r}: run the LiDAR stage first")
-    disparity = np.asarray(upstream[DISPARITY_KEY])
-    if disparity.shape != (frame.height, frame.width):
+def _read_pixels(upstream: Mapping[str, Any], frame: Frame) -> np.ndarray:
+    """upstream -> the (M, 3) LiDAR pixels px; ValueError naming a missing or bad list."""
+    if LIDAR_PIXELS_KEY not in upstream:
+        raise ValueError(f"upstream lacks {LIDAR_PIXELS_KEY!r}: run the LiDAR stage first")
+    points = np.asarray(upstream[LIDAR_PIXELS_KEY], dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"{LIDAR_PIXELS_KEY} has shape {points.shape}, expected (M, 3)")
+    u, v = points[:, 0], points[:, 1]
+    if len(points) and not (
+        (u.min() >= 0) & (u.max() < frame.width) & (v.min() >= 0) & (v.max() < frame.height)
+    ):
         raise ValueError(
-            f"{DISPARITY_KEY} has shape {disparity.shape}, expected ({frame.height}, {frame.width})"
+            f"{LIDAR_PIXELS_KEY} has pixels outside the {frame.width} x {frame.height} px image"
         )
-    return disparity
+    if np.any(np.diff(v) < 0):
+        raise ValueError(f"{LIDAR_PIXELS_KEY} is not sorted by v (row-major order)")
+    return points

@@ -10,8 +10,10 @@ import pytest
 from pipeline.config import OccupancyConfig, PipelineConfig
 from pipeline.geometry.boxes3d import box_centers, points_in_boxes, points_per_box
 from pipeline.io.labels import parse_labels
+from pipeline.io.png import disparity_to_png_values
 from schemas.occupancy import unpack_occupancy
 from stages import occupancy, uvd_boxes
+from stages.lidar_disparity import lidar_pixels
 from tests.test_uvd import (
     REAL_FRAMES,
     label_line,
@@ -36,7 +38,7 @@ def hand_made_case() -> tuple:
                     (30, 10, 6.0)):  # fmt: skip
         disparity[v, u] = d  # row v, column u
     upstream = {
-        "_disparity": disparity,
+        "_lidar_pixels": lidar_pixels(disparity),
         # Object 0: u 10..26, v 4..20, d 5..13: cells 1 px in u and v, 0.5 px in d.
         # Object 1: u 0..32, v 0..16, d 0.5..40.5: cells 2 px in u, 1 px in v, 2.5 px in d.
         "objects.uvd_min": np.array([[10, 4, 5.0], [0, 0, 0.5], [0, 0, 1.0]]),
@@ -79,12 +81,26 @@ def test_packbits_round_trip() -> None:
     np.testing.assert_array_equal(unpack_occupancy(packed, resolution), grid)
 
 
-def test_bad_disparity_input() -> None:
+def test_lidar_pixels_of_a_map_and_of_its_png_values() -> None:
     frame, upstream = hand_made_case()
-    with pytest.raises(ValueError, match="_disparity"):
+    pixels = upstream["_lidar_pixels"]
+    assert pixels.tolist() == [[10, 4, 5.0], [12, 7, 6.25], [13, 7, 6.75], [15, 10, 20.0],
+                               [30, 10, 6.0], [26, 20, 13.0]]  # fmt: skip
+    disparity = np.zeros((30, 40), np.float32)
+    disparity[pixels[:, 1].astype(int), pixels[:, 0].astype(int)] = pixels[:, 2]
+    np.testing.assert_array_equal(lidar_pixels(disparity_to_png_values(disparity)), pixels)
+
+
+def test_bad_lidar_pixels_input() -> None:
+    frame, upstream = hand_made_case()
+    pixels = upstream["_lidar_pixels"]
+    with pytest.raises(ValueError, match="_lidar_pixels"):
         occupancy.run(frame, PipelineConfig(), {k: v for k, v in upstream.items() if k[0] != "_"})
-    with pytest.raises(ValueError, match=r"\(30, 41\)"):
-        occupancy.run(frame, PipelineConfig(), {**upstream, "_disparity": np.zeros((30, 41))})
+    bad = {"shape": (pixels[:, :2], r"\(6, 2\)"), "outside": (pixels + [10, 0, 0], "40 x 30"),
+           "order": (pixels[::-1], "sorted by v")}  # fmt: skip
+    for given, message in bad.values():
+        with pytest.raises(ValueError, match=message):
+            occupancy.run(frame, PipelineConfig(), {**upstream, "_lidar_pixels": given})
 
 
 @pytest.mark.parametrize("frame_id", list(REAL_FRAMES))
@@ -93,7 +109,7 @@ def test_real_frames_counts(frame_id: str) -> None:
     config = PipelineConfig()
     upstream = uvd_boxes.run(frame, config, {})
     disparity = lidar_disparity(frame)
-    out = occupancy.run(frame, config, {**upstream, "_disparity": disparity})
+    out = occupancy.run(frame, config, {**upstream, "_lidar_pixels": lidar_pixels(disparity)})
     v, u = np.nonzero(disparity)
     pixels = np.stack([u, v, disparity[v, u]], axis=1)
     for n in range(len(frame.labels)):

@@ -7,7 +7,7 @@ A stage is a module in `stages/` with a function
 that returns new columns and touches no files. Keys name shard columns ("disparity_png"),
 per-object fields merged into the `objects` list ("objects.num_lidar_points", an (N, ...) array
 with one row per label object, DontCare included), or in-memory values for later stages that are
-not stored (a leading underscore: "_disparity"). `upstream` holds what earlier stages returned.
+not stored (a leading underscore: "_lidar_pixels"). `upstream` holds what earlier stages returned.
 
 Layouts without LiDAR (Scene Flow, Virtual KITTI 2) give an empty (0, 4) scan and layouts without
 labels (Scene Flow, KITTI raw) empty labels: every stage then computes its columns from nothing
