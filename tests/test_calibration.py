@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.geometry.calibration import CALIBRATION_SHAPES
+from pipeline.geometry.calibration import CALIBRATION_SHAPES, uvd_of_stereo_rows
 from pipeline.io.calib import format_calibration, parse_calibration, read_calibration
 from pipeline.io.errors import InputError
 
@@ -60,9 +60,10 @@ def test_velodyne_transform_matches_homogeneous(kitti_object: Path) -> None:
     tr[:3, :] = calib.Tr_velo_to_cam
     expected = (np.c_[points, np.ones(3)] @ (r0 @ tr).T)[:, :3]
     np.testing.assert_allclose(calib.velo_points_to_rect(points), expected)
-    front, index = calib.velo_points_in_front(points)
-    np.testing.assert_array_equal(index, [0, 2])  # the second point is behind the camera
-    np.testing.assert_allclose(front, expected[[0, 2]])
+    rect, image = calib.velo_points_with_projections(points)  # one product of the composition
+    np.testing.assert_allclose(rect, expected)
+    np.testing.assert_allclose(image, np.c_[expected, np.ones(3)] @ calib.stereo_rows.T)
+    np.testing.assert_allclose(uvd_of_stereo_rows(image), calib.project_rect_to_uvd(expected))
     np.testing.assert_allclose(calib.rect_points_to_velo(expected), points, atol=1e-9)
 
 

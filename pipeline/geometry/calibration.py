@@ -118,17 +118,6 @@ class Calibration:
         product = apply_affine(rows, points[:, :3])
         return product[:, :3], product[:, 3:]
 
-    def velo_points_in_front(
-        self, points: np.ndarray, min_depth_m: float = 0.0
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """points (M, 3+) velodyne m -> rect (K, 3) float64 m and index (K,) int64 into points,
-        for the points with rect z > min_depth_m (the depth row alone is computed for all)."""
-        transform = self.velo_to_rect
-        xyz = np.asarray(points[:, :3], dtype=np.float64)
-        depth = xyz @ transform[2, :3] + transform[2, 3]
-        index = np.flatnonzero(depth > min_depth_m)
-        return apply_affine(transform[:3], xyz[index]), index
-
     def rect_points_to_velo(self, rect: np.ndarray) -> np.ndarray:
         """rect (N, 3) m -> (N, 3) float64 velodyne m (the inverse of velo_points_to_rect)."""
         return apply_affine(np.linalg.inv(self.velo_to_rect)[:3], rect)
