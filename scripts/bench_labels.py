@@ -73,7 +73,8 @@ def ten_car_labels(frame: Frame) -> ObjectLabels:
 
 def time_stages(frame: Frame, config: PipelineConfig, repeats: int) -> dict[str, float]:
     """Median ms per stage over `repeats` runs (after one warm-up run), and their total."""
-    upstream = {"_disparity": lidar_disparity.run(frame, config, {})["_disparity"]}
+    key = lidar_disparity.LIDAR_PIXELS_KEY
+    upstream = {key: lidar_disparity.run(frame, config, {})[key]}
     times: dict[str, list[float]] = {name: [] for name, _ in STAGES}
     for repeat in range(repeats + 1):
         results = dict(upstream)
