@@ -242,11 +242,6 @@ class _MeasuringFile:
         if hasattr(os, "posix_fadvise") and not self.full:
             os.posix_fadvise(self._fd, 0, 0, os.POSIX_FADV_DONTNEED)
 
-    def fsync(self) -> None:
-        """Make the stored bytes durable (a full device may say so only now)."""
-        with self._full_device_noted():
-            os.fsync(self._fd)
-
     @contextlib.contextmanager
     def _full_device_noted(self) -> Iterator[None]:
         """A full device (ENOSPC, EDQUOT) inside the block sets `full`; other errors propagate."""
@@ -300,8 +295,8 @@ class ShardWriter:
     Memory holds at most one row group of rows. Leaving the `with` block on an exception deletes
     the temporary and leaves no file under the real name. A full device raises OutputError on
     leaving the block, with the size the whole shard needed; a read-only or unwritable folder
-    raises it at once. With durable=False a finished shard is left as `pending` (the module
-    docstring) for finish_shard.
+    raises it at once. A finished shard is made durable and renamed by finish_shard on leaving
+    the block, or with durable=False left as `pending` (the module docstring) for a later one.
     """
 
     def __init__(self, path: Path, config: PipelineConfig, durable: bool = True) -> None:
@@ -378,13 +373,8 @@ class ShardWriter:
                     # A writer left open would write to the closed file when collected.
                     self._close_quietly()
                     raise
-                if self.durable:
-                    self._file.fsync()
                 self._file.close()
-                if not self._file.full and self.durable:
-                    os.replace(self._tmp, self.path)
-                    fsync_directory(self.path.parent)
-                elif not self._file.full:
+                if not self._file.full:
                     self.pending = PendingShard(self._tmp, self.path, self._file.size)
             else:
                 self._close_quietly()
@@ -399,6 +389,9 @@ class ShardWriter:
                 self._tmp.unlink(missing_ok=True)
         if exc_type is None and self._file.full:
             raise OutputError(self.path, _full_disk_problem(self.path.parent, self._file.size))
+        if self.durable and self.pending is not None:
+            pending, self.pending = self.pending, None
+            finish_shard(pending)
 
     def _close_quietly(self) -> None:
         """Close after an exception in the block: that exception is the one to report."""
