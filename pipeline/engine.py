@@ -10,7 +10,7 @@
   (`-v`); Ray's session logs keep all of it.
 Each writes through the same atomic shard writer, so the output is byte-identical whatever ran
 it. Locally (serial or pool) a shard's closing fsync and rename run on a thread of this process
-while the next shard is built (pipeline.io.shards.finish_shard), and a shard enters the manifest
+while the next shard is built (pipeline.io.shards.finish_file), and a shard enters the manifest
 only once they are done; Ray workers, which may sit on other machines, finish their own. The run
 holds OUT/.lock, removes a killed run's temporaries first, rewrites the manifest after every
 shard, and writes _SUCCESS last (not when a stage failed: see pipeline.runner).
@@ -47,7 +47,7 @@ from pipeline.io.manifest import (
     write_manifest,
     write_quarantine,
 )
-from pipeline.io.shards import OutputError, finish_shard, load_arrow_conversion, output_problem
+from pipeline.io.shards import OutputError, finish_file, load_arrow_conversion, output_problem
 from pipeline.runner import SHARDS_FOLDER, ShardOutcome, build_shard_task, plan_shards
 from schemas.frames import SCHEMA_VERSION
 
@@ -120,7 +120,7 @@ def _serial(tasks, previous, config, out_dir, options, bar) -> Iterator[ShardOut
 
 def _durable_in_order(outcomes: Iterator[ShardOutcome]) -> Iterator[ShardOutcome]:
     """The outcomes of an executor whose shards are left pending, each once its shard is
-    durable and in place: finish_shard runs on a thread while the next outcome is made (the
+    durable and in place: finish_file runs on a thread while the next outcome is made (the
     next shard built), so its fsync's wait for the device overlaps that work. When making the
     next one fails, the shard finished before it is still reported (its manifest entry is
     kept), then the error raised."""
@@ -138,7 +138,7 @@ def _durable_in_order(outcomes: Iterator[ShardOutcome]) -> Iterator[ShardOutcome
                     yield _when_durable(*waiting)
                 raise
             pending = outcome.pending
-            future = finisher.submit(finish_shard, pending) if pending is not None else None
+            future = finisher.submit(finish_file, pending) if pending is not None else None
             if waiting is not None:
                 yield _when_durable(*waiting)
             waiting = (outcome, future)
@@ -147,7 +147,7 @@ def _durable_in_order(outcomes: Iterator[ShardOutcome]) -> Iterator[ShardOutcome
 
 
 def _when_durable(outcome: ShardOutcome, finishing: Future | None) -> ShardOutcome:
-    """The outcome once its shard's finish_shard has returned (its error raised here)."""
+    """The outcome once its shard's finish_file has returned (its error raised here)."""
     if finishing is not None:
         finishing.result()
     return outcome

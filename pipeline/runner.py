@@ -4,7 +4,7 @@ The unit of work is a shard: a fixed list of frames taken from the sorted frame 
 so shard names and contents never depend on timing or on the order files were listed in.
 `build_shard_task` is a plain function of picklable arguments, so a process pool or a Ray task
 can run it; everything it writes goes through the atomic shard writer. With durable=False the
-shard is left for pipeline.io.shards.finish_shard (ShardOutcome.pending), which the engine runs
+shard is left for pipeline.io.shards.finish_file (ShardOutcome.pending), which the engine runs
 while the next shard is built.
 
 A frame whose files are bad (InputError) is quarantined: bad data. Any other exception while a
@@ -36,7 +36,7 @@ from pipeline.io.manifest import (
 )
 from pipeline.io.manifest import inputs_hash as compute_inputs_hash
 from pipeline.io.rows import frame_row
-from pipeline.io.shards import PendingShard, ShardWriter
+from pipeline.io.shards import PendingFile, ShardWriter
 from schemas.frames import SCHEMA_VERSION
 from stages import STAGES
 
@@ -71,7 +71,7 @@ class ShardOutcome:
     entry: ShardEntry
     skipped: bool
     seconds: float
-    pending: PendingShard | None = None  # built with durable=False: not yet fsynced nor renamed
+    pending: PendingFile | None = None  # built with durable=False: not yet fsynced nor renamed
 
 
 def plan_shards(refs: Iterable[FrameRef], frames_per_shard: int) -> list[ShardTask]:

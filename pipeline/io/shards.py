@@ -14,10 +14,10 @@ says how large the whole shard is.
 The shard's content digest (pipeline.io.digests) is taken from the bytes as they are written.
 
 A writer opened with durable=False leaves the finished temporary unsynced and un-renamed and
-says so in `pending` (PendingShard); finish_shard then makes it durable and renames it, on
+says so in `pending` (PendingFile); finish_file then makes it durable and renames it, on
 another thread or in another process of the same machine. The engine does this so that a
 shard's closing fsync, a wait for the device of about 40 ms a 32-frame KITTI shard, overlaps the
-next shard's work; a shard is reported only once finish_shard has returned.
+next shard's work; a shard is reported only once finish_file has returned.
 """
 
 from __future__ import annotations
@@ -181,18 +181,43 @@ def temporary_path(path: Path) -> Path:
     return path.with_name(f"{TEMPORARY_PREFIX}{path.name}.tmp-{os.getpid()}")
 
 
+@dataclass(frozen=True)
+class PendingFile:
+    """A written temporary, neither fsynced nor renamed yet (a shard of a ShardWriter with
+    durable=False, or atomic_write_bytes' file): finish_file completes it."""
+
+    temporary: Path
+    path: Path
+    size: int  # bytes
+
+
+def finish_file(pending: PendingFile) -> None:
+    """fsync a pending file, rename it into place and fsync its folder: how every file under OUT
+    becomes durable; OutputError (and the temporary removed) when the device refuses."""
+    try:
+        fd = os.open(pending.temporary, os.O_RDONLY)  # fsync syncs the file, whoever wrote it
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(pending.temporary, pending.path)
+        fsync_directory(pending.path.parent)
+    except OSError as error:
+        with contextlib.suppress(OSError):
+            pending.temporary.unlink(missing_ok=True)
+        output_error = _as_output_error(pending.path, error, pending.size)
+        if output_error is None:
+            raise
+        raise output_error from None
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write `data` to `path` through a hidden temporary and a rename; OutputError (and no
+    """Write `data` to `path` through a hidden temporary and finish_file; OutputError (and no
     temporary left) when OUT cannot take it."""
     tmp = temporary_path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        with open(tmp, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-        fsync_directory(path.parent)
+        tmp.write_bytes(data)
     except OSError as error:
         with contextlib.suppress(OSError):  # a read-only folder refuses even this
             tmp.unlink(missing_ok=True)
@@ -200,6 +225,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         if output_error is None:
             raise
         raise output_error from None
+    finish_file(PendingFile(tmp, path, len(data)))
 
 
 class _MeasuringFile:
@@ -259,43 +285,13 @@ class _MeasuringFile:
             os.close(self._fd)
 
 
-@dataclass(frozen=True)
-class PendingShard:
-    """A finished shard's temporary, written but neither fsynced nor renamed (ShardWriter with
-    durable=False): finish_shard completes it."""
-
-    temporary: Path
-    path: Path
-    size: int  # bytes
-
-
-def finish_shard(pending: PendingShard) -> None:
-    """fsync a pending shard, rename it into place and fsync its folder, as a durable writer does
-    on closing; OutputError (and the temporary removed) when the device refuses."""
-    try:
-        fd = os.open(pending.temporary, os.O_RDONLY)  # fsync syncs the file, whoever wrote it
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(pending.temporary, pending.path)
-        fsync_directory(pending.path.parent)
-    except OSError as error:
-        with contextlib.suppress(OSError):
-            pending.temporary.unlink(missing_ok=True)
-        output_error = _as_output_error(pending.path, error, pending.size)
-        if output_error is None:
-            raise
-        raise output_error from None
-
-
 class ShardWriter:
     """Stream frame rows into one shard file, a row group at a time, and rename it into place.
 
     Memory holds at most one row group of rows. Leaving the `with` block on an exception deletes
     the temporary and leaves no file under the real name. A full device raises OutputError on
     leaving the block, with the size the whole shard needed; a read-only or unwritable folder
-    raises it at once. A finished shard is made durable and renamed by finish_shard on leaving
+    raises it at once. A finished shard is made durable and renamed by finish_file on leaving
     the block, or with durable=False left as `pending` (the module docstring) for a later one.
     """
 
@@ -303,7 +299,7 @@ class ShardWriter:
         self.path = path
         self.rows_written = 0
         self.durable = durable
-        self.pending: PendingShard | None = None  # set on closing when not durable
+        self.pending: PendingFile | None = None  # set on closing when not durable
         self._schema = frame_schema(config)
         self._row_group_frames = config.shards.row_group_frames
         self._buffer: list[dict[str, Any]] = []
@@ -375,7 +371,7 @@ class ShardWriter:
                     raise
                 self._file.close()
                 if not self._file.full:
-                    self.pending = PendingShard(self._tmp, self.path, self._file.size)
+                    self.pending = PendingFile(self._tmp, self.path, self._file.size)
             else:
                 self._close_quietly()
         except OSError as error:
@@ -391,7 +387,7 @@ class ShardWriter:
             raise OutputError(self.path, _full_disk_problem(self.path.parent, self._file.size))
         if self.durable and self.pending is not None:
             pending, self.pending = self.pending, None
-            finish_shard(pending)
+            finish_file(pending)
 
     def _close_quietly(self) -> None:
         """Close after an exception in the block: that exception is the one to report."""
