@@ -78,8 +78,7 @@ class _Candidates(NamedTuple):
     """Anchors of a class's templates near one object."""
 
     anchors: np.ndarray  # (n,) int64 flat anchor indices, sorted
-    boxes: np.ndarray  # (n, 6) float64 padded (u, v, d) px
-    iou: np.ndarray  # (n,) float64 IoU with the object (0 for invalid anchors)
+    iou: np.ndarray  # (n,) float64 IoU with the object
     row: int  # the object's label row
 
 
@@ -153,7 +152,7 @@ def _match_class(
             near = grid.anchors_near(boxes[n], templates, negative_iou)
             ignored.append(near.index[near.iou >= negative_iou])
     ignored += [grid.anchors_inside(region, templates) for region in regions]
-    match = _assign(candidates, grid.anchors.positive_iou, negative_iou)
+    match = _assign(grid, candidates, negative_iou)
     ignore = np.sort(np.concatenate([match.ignored, *ignored]))
     ignore = ignore[np.r_[True, ignore[1:] != ignore[:-1]]] if len(ignore) else ignore
     return match._replace(
@@ -162,12 +161,12 @@ def _match_class(
     )
 
 
-def _assign(candidates: list[_Candidates], positive_iou: float, negative_iou: float) -> _Match:
-    """Anchors near each matched object -> positives and the anchors between the thresholds."""
+def _assign(grid: AnchorGrid, candidates: list[_Candidates], negative_iou: float) -> _Match:
+    """Anchors near each matched object -> positives (with their boxes) and the anchors between
+    the thresholds."""
     anchor = np.concatenate([_NO_INDEX, *(c.anchors for c in candidates)])
     if not len(anchor):
         return _Match(_NO_INDEX, _NO_INDEX, np.zeros((0, BOX_COLUMNS)), _NO_INDEX, {})
-    box = np.concatenate([c.boxes for c in candidates])
     iou = np.concatenate([c.iou for c in candidates])
     row = np.concatenate([np.full(len(c.anchors), c.row, dtype=np.int64) for c in candidates])
     # Per anchor, the object of highest IoU (the earlier object on a tie). Each object's anchors
@@ -176,8 +175,8 @@ def _assign(candidates: list[_Candidates], positive_iou: float, negative_iou: fl
     if (anchor[best][1:] == anchor[best][:-1]).any():
         best = np.lexsort((-iou, anchor))
         best = best[np.r_[True, anchor[best][1:] != anchor[best][:-1]]]
-    anchor, box, iou, row = anchor[best], box[best], iou[best], row[best]
-    positive = iou >= positive_iou
+    anchor, iou, row = anchor[best], iou[best], row[best]
+    positive = iou >= grid.anchors.positive_iou
     # Each object's best anchor, weakest first so that a shared anchor goes to the higher IoU.
     forced = [(c.iou.max(), c.anchors[c.iou.argmax()], c.row) for c in candidates
               if c.iou.max(initial=0.0) > 0]  # fmt: skip
@@ -185,7 +184,7 @@ def _assign(candidates: list[_Candidates], positive_iou: float, negative_iou: fl
         at = np.searchsorted(anchor, forced_anchor)
         positive[at], row[at] = True, forced_row
     between = anchor[(iou >= negative_iou) & ~positive]
-    return _Match(anchor[positive], row[positive], box[positive], between, {})
+    return _Match(anchor[positive], row[positive], grid.boxes(anchor[positive]), between, {})
 
 
 def _column_region(bbox: np.ndarray) -> np.ndarray:

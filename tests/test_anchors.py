@@ -171,6 +171,25 @@ def test_invalid_anchors_and_k0() -> None:
             templates=car_templates((0.0,), (4.0,)))))  # fmt: skip
 
 
+def test_invalid_anchors_inside_equal_their_definition() -> None:
+    """invalid_anchors_inside, found from the invalid columns alone, lists exactly the anchors of
+    anchors_inside without a box, for regions reaching into, beside and short of the invalid
+    levels (k >= 36 of the yaw pi/2 template in the simple camera)."""
+    grid = AnchorGrid.for_image(simple_calibration(), 64, 96, TWO_YAWS)
+    boxes = grid.all_boxes(np.float64).reshape(-1, 6)
+    everywhere_near = [-np.inf, -np.inf, 140, np.inf, np.inf, np.inf]
+    regions = ([10, 5, 100, 60, 40, 190], everywhere_near, [30, 20, 0, 31, 21, 150],
+               [0, 0, 10, 90, 60, 130], [50, 70, 150, 60, 80, 190])  # fmt: skip
+    found = 0
+    for region in regions:
+        inside = grid.anchors_inside(np.array(region, dtype=float), [0, 1])
+        expected = inside[np.isnan(boxes[inside, 0])]
+        invalid = grid.invalid_anchors_inside(np.array(region, dtype=float), [0, 1])
+        np.testing.assert_array_equal(invalid, expected)
+        found += len(invalid)
+    assert found > 1000  # the regions do reach invalid anchors
+
+
 def test_boxes_agree_with_all_boxes() -> None:
     frame = real_frame("000002")
     grid = AnchorGrid.for_image(frame.calib, 96, 160, PipelineConfig())

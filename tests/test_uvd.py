@@ -14,6 +14,7 @@ from pipeline.geometry.uvd import (
     boxes_from_centers_extents,
     centers_extents,
     check_boxes,
+    column_iou,
     corner_extents,
     decode,
     encode,
@@ -156,6 +157,21 @@ def test_pairwise_iou_known_boxes() -> None:
     assert iou[1, 2] == pytest.approx(1 / 15)
     assert iou[0, 3] == pytest.approx(1.0)
     assert np.isnan(pairwise_iou(np.full((1, 6), np.nan), a)).all()
+
+
+def test_column_iou_is_pairwise_iou_to_the_bit() -> None:
+    """column_iou (the anchor search's IoU on six columns) gives pairwise_iou's values exactly,
+    for overlapping, touching, disjoint and degenerate boxes, since thresholds decide labels."""
+    rng = np.random.default_rng(7)
+    low = rng.uniform(0, 50, (4000, 3))
+    boxes = np.concatenate([low, low + rng.uniform(0, 30, (4000, 3))], axis=1)
+    boxes[:10, 3:] = boxes[:10, :3]  # empty boxes
+    for box in (boxes[11], np.array([10, 10, 10, 40, 30, 20.0]), boxes[12] + 100, boxes[0]):
+        expected = pairwise_iou(boxes, box[None])[:, 0]
+        got = column_iou(tuple(boxes.T), box)
+        assert got.dtype == np.float64
+        np.testing.assert_array_equal(got, expected)
+    assert (pairwise_iou(boxes, boxes[11][None]) > 0).sum() > 300
 
 
 def test_check_boxes_names_the_shape() -> None:

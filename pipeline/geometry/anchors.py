@@ -57,9 +57,9 @@ from pipeline.geometry.calibration import Calibration
 from pipeline.geometry.uvd import (
     BOX_COLUMNS,
     check_boxes,
+    column_iou,
     corner_extents,
     pad_disparity,
-    pairwise_iou,
 )
 
 #: Relative safety margin taken off the sampled lower bound of an anchor's v-extent.
@@ -151,9 +151,16 @@ def _cells(pair_px: tuple[int, int], stride: int, what: str) -> tuple[int, int]:
 class AnchorsNear(NamedTuple):
     """Anchors of some templates near one (u, v, d) box (AnchorGrid.anchors_near)."""
 
+    index: np.ndarray  # (n,) int64 flat anchor indices, sorted (valid anchors only)
+    iou: np.ndarray  # (n,) float64 IoU with the box
+
+
+class _Cells(NamedTuple):
+    """Candidate anchors of a search (AnchorGrid._candidates)."""
+
     index: np.ndarray  # (n,) int64 flat anchor indices, sorted
-    boxes: np.ndarray  # (n, 6) float64 padded (u, v, d) px; NaN rows for invalid anchors
-    iou: np.ndarray  # (n,) float64 IoU with the box, 0 for invalid anchors
+    table_column: np.ndarray  # (n,) int64 (t*D + k)*Ws + i, their column of the reach tables
+    row: np.ndarray  # (n,) int64 j
 
 
 @dataclass(frozen=True)
@@ -336,17 +343,21 @@ class AnchorGrid:
     ) -> np.ndarray:
         """Broadcastable int arrays (t, k, j, i) -> (..., 6) float64 padded boxes px from the
         reach tables (_ReachTables: exact); NaN for k = 0 and invalid anchors."""
-        terms = self._reach.box_terms
         _, depth, _, cols = self.shape
         t, k, j, i = np.broadcast_arrays(template, level, row, column)
-        at = terms.reshape(len(terms), -1)[:, (t * depth + k) * cols + i]  # (16, ...)
-        v = self.axis_centres[1][j]
+        return np.stack(self._box_columns((t * depth + k) * cols + i, j), axis=-1)
+
+    def _box_columns(self, table_column: np.ndarray, row: np.ndarray) -> tuple[np.ndarray, ...]:
+        """table_column (...) int (t*D + k)*Ws + i and row j (...) int -> the six (...) float64
+        columns (u_min, v_min, d_min, u_max, v_max, d_max) px of those anchors' padded boxes."""
+        at = self._reach.box_terms.reshape(16, -1)[:, table_column]  # (16, ...)
+        v = self.axis_centres[1][row]
         # Least top and greatest bottom corner v (elementwise: faster than reducing an axis of 4).
         top = [at[4 + c] * v + at[8 + c] for c in range(4)]
         bottom = [at[4 + c] * v + at[12 + c] for c in range(4)]
         v_lo = np.minimum(np.minimum(top[0], top[1]), np.minimum(top[2], top[3]))
         v_hi = np.maximum(np.maximum(bottom[0], bottom[1]), np.maximum(bottom[2], bottom[3]))
-        return np.stack([at[0], v_lo, at[1], at[2], v_hi, at[3]], axis=-1)
+        return at[0], v_lo, at[1], at[2], v_hi, at[3]
 
     def _projected_boxes(self, voxels: np.ndarray) -> np.ndarray:
         """voxels (n,) int -> (T, n, 6) float64 padded boxes px of every template, from the 8
@@ -477,6 +488,10 @@ class AnchorGrid:
         only a small block of the grid near the box is looked at, and the bound is tight. The
         templates' (t, k) pairs are searched together as one axis.
         """
+        return self._candidates(box, templates, min_iou).index
+
+    def _candidates(self, box: np.ndarray, templates: Sequence[int], min_iou: float) -> _Cells:
+        """candidate_anchors, with each anchor's reach-table column and row."""
         box = check_boxes(np.reshape(box, (1, BOX_COLUMNS)), "box")[0]
         extent = np.maximum(box[3:] - box[:3], np.finfo(np.float64).tiny)
         reach = self._reach
@@ -491,40 +506,29 @@ class AnchorGrid:
         d_range = reach.level_d_range[templates].reshape(-1, 2)  # (T'*D, 2), rows (t, k)
         d_fraction = _overlap(d_range[:, 0], d_range[:, 1], box[2], box[5]) / extent[2]
         tks = np.flatnonzero(keep(d_fraction) & (np.arange(len(d_range)) % depth > 0))
-        t_of, k_of = templates[tks // depth], tks % depth  # (ntk,) template and level
-        u_lo, d_lo, u_hi, d_hi = reach.box_terms[:4, t_of, k_of]  # each (ntk, Ws)
+        levels = templates[tks // depth] * depth + tks % depth  # (ntk,) t*D + k
+        u_lo, d_lo, u_hi, d_hi = reach.box_terms[:4].reshape(4, -1, cols)[:, levels]  # (ntk, Ws)
         inter_ud = _overlap(u_lo, u_hi, box[0], box[3]) * _overlap(d_lo, d_hi, box[2], box[5])
-        v_below, v_above = np.moveaxis(reach.row_reach[t_of, k_of], -1, 0)  # (ntk, Hs)
+        area_ud = (u_hi - u_lo) * (d_hi - d_lo)
+        v_below, v_above = np.moveaxis(reach.row_reach.reshape(-1, rows, 2)[levels], -1, 0)
         v = self.axis_centres[1]
-        inter_v = _overlap(v - v_below, v + v_above, box[1], box[4])
+        inter_v = _overlap(v - v_below, v + v_above, box[1], box[4])  # (ntk, Hs)
         f_ud, f_v = inter_ud / (extent[0] * extent[2]), inter_v / extent[1]
-        i_s = np.flatnonzero(keep(f_ud * f_v.max(axis=1, initial=0)[:, None]).any(axis=0))
-        js = np.flatnonzero(keep(f_v * f_ud.max(axis=1, initial=0)[:, None]).any(axis=0))
-
-        # The exact bound I' / (max(A', I') + B - I') >= min_iou on the block (ntk, nj, ni) left,
-        # as I' (1 + min_iou) >= min_iou (max(A', I') + B) (in place, in float32 with the slack
-        # of _BOUND_SLACK so that rounding never drops an anchor); it is at most I' / B, so it
-        # keeps no anchor that the factors ruled out. NaN (invalid anchors) compares false.
-        # A bound only: float32 halves the block's memory traffic. IoU > 0 (min_iou = 0) stays
-        # float64, where a product of small overlaps must not underflow to 0.
-        block = np.float32 if min_iou > 0 else np.float64
-        inter = inter_ud[:, None, i_s].astype(block) * inter_v[:, js, None].astype(block)
-        area_ud = ((u_hi - u_lo) * (d_hi - d_lo))[:, None, i_s].astype(block)
-        volume = area_ud * reach.row_min_extent[t_of, k_of][:, js, None].astype(block)
-        with np.errstate(invalid="ignore"):
-            if min_iou > 0:
-                np.maximum(volume, inter, out=volume)
-                volume += block(np.prod(extent))
-                volume *= block(min_iou * (1 - _BOUND_SLACK))
-                inter *= block(1 + min_iou)
-                kept = inter >= volume
-            else:
-                kept = (inter > 0) & ~np.isnan(volume)
+        columns_kept = keep(f_ud * f_v.max(axis=1, initial=0)[:, None])  # (ntk, Ws)
+        rows_kept = keep(f_v * f_ud.max(axis=1, initial=0)[:, None])  # (ntk, Hs)
+        i_s, js = np.flatnonzero(columns_kept.any(axis=0)), np.flatnonzero(rows_kept.any(axis=0))
+        kept = _bound_reaches(
+            inter_ud[:, None, i_s], inter_v[:, js, None], area_ud[:, None, i_s],
+            reach.row_min_extent.reshape(-1, rows)[levels][:, js, None], float(np.prod(extent)),
+            min_iou,
+        )  # fmt: skip
         # A flat search and two divmods: a third of the time of np.nonzero on the 3-D block.
         tk_jj, ii = np.divmod(np.flatnonzero(kept), kept.shape[2])
         tk, jj = np.divmod(tk_jj, kept.shape[1])
-        index = ((t_of[tk] * depth + k_of[tk]) * rows + js[jj]) * cols + i_s[ii]
-        return index if _is_sorted(templates) else np.sort(index)
+        level, row, column = levels[tk], js[jj], i_s[ii]
+        index = (level * rows + row) * cols + column
+        order = slice(None) if _is_sorted(templates) else np.argsort(index)
+        return _Cells(index[order], (level * cols + column)[order], row[order])
 
     def anchors_near(
         self,
@@ -534,7 +538,7 @@ class AnchorGrid:
         fallbacks: Sequence[float] = (),
     ) -> AnchorsNear:
         """box (6,) padded px -> the anchors of the templates that may reach min_iou with it (a
-        superset: candidate_anchors), with their boxes and exact IoU.
+        superset: candidate_anchors), with their exact IoU.
 
         fallbacks: fractions of min_iou searched in turn while no anchor found reaches the last
         threshold searched (anchors outside a search at threshold x have IoU < x, so the first
@@ -550,39 +554,87 @@ class AnchorGrid:
         return near
 
     def _near(self, box: np.ndarray, templates: Sequence[int], min_iou: float) -> AnchorsNear:
-        """One search of anchors_near."""
-        index = self.candidate_anchors(box, templates, min_iou)
-        boxes = self.boxes(index)
-        iou = np.nan_to_num(pairwise_iou(boxes, np.reshape(box, (1, BOX_COLUMNS)))[:, 0], nan=0.0)
-        return AnchorsNear(index, boxes, iou)
+        """One search of anchors_near: the IoU of each candidate from its box's six columns (the
+        values of pairwise_iou with boxes(index); a candidate always has a box)."""
+        found = self._candidates(box, templates, min_iou)
+        columns = self._box_columns(found.table_column, found.row)
+        return AnchorsNear(found.index, column_iou(columns, np.asarray(box, dtype=np.float64)))
 
     def anchors_inside(self, region: np.ndarray, templates: Sequence[int]) -> np.ndarray:
         """region (6,) px (bounds may be +-inf) -> (n,) int64 sorted flat indices of the anchors
         of the given templates (sorted), k >= 1, whose centre (u, v, s_d*k + o_t) lies in the
         closed region."""
-        region = np.asarray(region, dtype=np.float64).reshape(BOX_COLUMNS)
-        u, v, _ = self.axis_centres
-        j = np.flatnonzero((v >= region[1]) & (v <= region[4]))
-        i = np.flatnonzero((u >= region[0]) & (u <= region[3]))
         out = [_NO_VOXELS]
         for t in templates:
-            d = self.anchor_disparities(t)
-            k = np.flatnonzero((np.arange(len(d)) > 0) & (d >= region[2]) & (d <= region[5]))
+            k, j, i = self._levels_rows_columns_inside(region, t)
             out.append(self.flatten(t, k[:, None, None], j[None, :, None], i).reshape(-1))
         return np.concatenate(out)
 
     def invalid_anchors_inside(self, region: np.ndarray, templates: Sequence[int]) -> np.ndarray:
         """region (6,) px -> (n,) int64 sorted flat indices of the invalid anchors of the given
-        templates (sorted) whose centre lies in it (anchors_inside)."""
+        templates (sorted) whose centre lies in it (anchors_inside).
+
+        Found from the template's invalid (k, i) columns alone (validity does not depend on the
+        row j), never listing the valid anchors of the region (a near object's region holds
+        hundreds of thousands)."""
         out = [_NO_VOXELS]
         for t in templates:
             d = self.anchor_disparities(t)
             if not (self._reach.level_invalid[t] & (d >= region[2]) & (d <= region[5])).any():
+                continue  # most regions: no level of the template there has invalid anchors
+            k, j, i = self._levels_rows_columns_inside(region, t)
+            invalid = ~self.valid_columns(t)[k[:, None], i]  # (nk, ni)
+            levels = np.flatnonzero(invalid.any(axis=1))
+            if not len(levels) or not len(j):
                 continue
-            index = self.anchors_inside(region, [t])
-            _, k, _, i = self.unflatten(index)
-            out.append(index[~self.valid_columns(t)[k, i]])
+            block = np.broadcast_to(invalid[levels, None, :], (len(levels), len(j), len(i)))
+            at_kj, at_i = np.divmod(np.flatnonzero(block), len(i))
+            at_k, at_j = np.divmod(at_kj, len(j))
+            out.append(self.flatten(t, k[levels][at_k], j[at_j], i[at_i]))
         return np.concatenate(out)
+
+    def _levels_rows_columns_inside(
+        self, region: np.ndarray, template: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """region (6,) px -> levels k >= 1, rows j and columns i (each sorted int64) where the
+        template's anchor centres (u, v, s_d*k + o_t) lie in the closed region (anchors_inside)."""
+        region = np.asarray(region, dtype=np.float64).reshape(BOX_COLUMNS)
+        u, v, _ = self.axis_centres
+        d = self.anchor_disparities(template)
+        k = np.flatnonzero((np.arange(len(d)) > 0) & (d >= region[2]) & (d <= region[5]))
+        j = np.flatnonzero((v >= region[1]) & (v <= region[4]))
+        i = np.flatnonzero((u >= region[0]) & (u <= region[3]))
+        return k, j, i
+
+
+def _bound_reaches(
+    inter_ud: np.ndarray,
+    inter_v: np.ndarray,
+    area_ud: np.ndarray,
+    min_extent: np.ndarray,
+    box_volume: float,
+    min_iou: float,
+) -> np.ndarray:
+    """The candidate search's bound on a block: I' = inter_ud * inter_v and A' = area_ud *
+    min_extent (broadcast to (ntk, nj, ni)) -> (ntk, nj, ni) bool, I' / (max(A', I') + B - I') >=
+    min_iou (> 0 for min_iou = 0); False where A' is NaN (invalid anchors).
+
+    Tested as I' (1 + min_iou) >= min_iou (max(A', I') + B), in place, in float32 with the slack
+    of _BOUND_SLACK so that rounding never drops an anchor; it is at most I' / B, so it keeps no
+    anchor that the factors ruled out. A bound only: float32 halves the block's memory traffic.
+    IoU > 0 (min_iou = 0) stays float64, where a product of small overlaps must not underflow.
+    """
+    block = np.float32 if min_iou > 0 else np.float64
+    inter = inter_ud.astype(block) * inter_v.astype(block)
+    volume = area_ud.astype(block) * min_extent.astype(block)
+    with np.errstate(invalid="ignore"):
+        if min_iou <= 0:
+            return (inter > 0) & ~np.isnan(volume)
+        np.maximum(volume, inter, out=volume)
+        volume += block(box_volume)
+        volume *= block(min_iou * (1 - _BOUND_SLACK))
+        inter *= block(1 + min_iou)
+        return inter >= volume
 
 
 def _is_sorted(values: np.ndarray) -> bool:

@@ -130,6 +130,22 @@ def pairwise_iou(boxes1: np.ndarray, boxes2: np.ndarray) -> np.ndarray:
     return xp.where(positive, ratio, xp.where(xp.isnan(union), union, 0.0))
 
 
+def column_iou(columns: tuple[np.ndarray, ...], box: np.ndarray) -> np.ndarray:
+    """columns: six (n,) float64 arrays (u_min, v_min, d_min, u_max, v_max, d_max) px of n boxes,
+    box (6,) px -> (n,) float64 3D IoU of each with box: pairwise_iou's values to the last bit
+    (the same operations in the same order), without building an (n, 6) array."""
+    box = np.asarray(box, dtype=np.float64).reshape(BOX_COLUMNS)
+    overlap = [np.clip(np.minimum(columns[a + 3], box[a + 3]) - np.maximum(columns[a], box[a]),
+                       0, None) for a in range(3)]  # fmt: skip
+    intersection = overlap[0] * overlap[1] * overlap[2]
+    volume = (columns[3] - columns[0]) * (columns[4] - columns[1]) * (columns[5] - columns[2])
+    extent = box[3:] - box[:3]
+    union = volume + _volume(extent) - intersection
+    positive = union > 0
+    ratio = intersection / np.where(positive, union, 1.0)
+    return np.where(positive, ratio, np.where(np.isnan(union), union, 0.0))
+
+
 def _volume(extents: np.ndarray) -> np.ndarray:
     """extents (..., 3) px -> (...) their product, as two multiplies: the same values as a
     product reduction (left to right), which numpy runs several times slower over an axis of 3."""
