@@ -10,8 +10,10 @@
   (`-v`); Ray's session logs keep all of it.
 Each writes through the same atomic shard writer, so the output is byte-identical whatever ran
 it. Locally (serial or pool) a shard's closing fsync and rename run on a thread of this process
-while the next shard is built (pipeline.io.shards.finish_file), and a shard enters the manifest
-only once they are done; Ray workers, which may sit on other machines, finish their own. The run
+while the next shard is built (pipeline.io.shards.finish_file), followed on that thread by the
+manifest's rewrite, so a shard enters the manifest only once they are done and the run's own
+thread never waits for the device; Ray workers, which may sit on other machines, finish their
+own. The run
 holds OUT/.lock, removes a killed run's temporaries first, rewrites the manifest after every
 shard, and writes _SUCCESS last (not when a stage failed: see pipeline.runner).
 
@@ -27,10 +29,11 @@ from __future__ import annotations
 import logging
 import os
 import sys
+import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor, as_completed
-from contextlib import ExitStack, closing, contextmanager
+from contextlib import ExitStack, closing, contextmanager, suppress
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -118,16 +121,36 @@ def _serial(tasks, previous, config, out_dir, options, bar) -> Iterator[ShardOut
         yield outcome
 
 
-def _durable_in_order(outcomes: Iterator[ShardOutcome]) -> Iterator[ShardOutcome]:
+def _durable_in_order(
+    outcomes: Iterator[ShardOutcome], record: Callable[[ShardOutcome], None]
+) -> Iterator[ShardOutcome]:
     """The outcomes of an executor whose shards are left pending, each once its shard is
-    durable and in place: finish_file runs on a thread while the next outcome is made (the
-    next shard built), so its fsync's wait for the device overlaps that work. When making the
-    next one fails, the shard finished before it is still reported (its manifest entry is
-    kept), then the error raised."""
+    durable and in place and `record` (the manifest's rewrite) has run for it: finish_file and
+    then record run on a thread while the next outcome is made (the next shard built), so their
+    fsyncs' waits for the device overlap that work; one thread keeps them in order. When making
+    the next one fails, the shard finished before it is still reported (its manifest entry is
+    kept), then the error raised; when finishing one fails, a shard queued after it is dropped
+    (its temporary removed) rather than listed."""
     finishing = ThreadPoolExecutor(max_workers=1, thread_name_prefix="finish-shard")
+    failed = threading.Event()
+
+    def finish(outcome: ShardOutcome) -> None:
+        if failed.is_set():  # the run ends at its first error: a shard built after it is dropped
+            if outcome.pending is not None:
+                with suppress(OSError):
+                    outcome.pending.temporary.unlink(missing_ok=True)
+            return
+        try:
+            if outcome.pending is not None:
+                finish_file(outcome.pending)
+            record(outcome)
+        except BaseException:
+            failed.set()
+            raise
+
     # closing: the executor stops at once on an error, as the run's own closing asks.
     with closing(outcomes), finishing as finisher:
-        waiting: tuple[ShardOutcome, Future | None] | None = None
+        waiting: tuple[ShardOutcome, Future] | None = None
         while True:
             try:
                 outcome = next(outcomes)
@@ -137,8 +160,7 @@ def _durable_in_order(outcomes: Iterator[ShardOutcome]) -> Iterator[ShardOutcome
                 if waiting is not None:
                     yield _when_durable(*waiting)
                 raise
-            pending = outcome.pending
-            future = finisher.submit(finish_file, pending) if pending is not None else None
+            future = finisher.submit(finish, outcome)
             if waiting is not None:
                 yield _when_durable(*waiting)
             waiting = (outcome, future)
@@ -146,10 +168,20 @@ def _durable_in_order(outcomes: Iterator[ShardOutcome]) -> Iterator[ShardOutcome
             yield _when_durable(*waiting)
 
 
-def _when_durable(outcome: ShardOutcome, finishing: Future | None) -> ShardOutcome:
-    """The outcome once its shard's finish_file has returned (its error raised here)."""
-    if finishing is not None:
-        finishing.result()
+def _recorded_in_order(
+    outcomes: Iterator[ShardOutcome], record: Callable[[ShardOutcome], None]
+) -> Iterator[ShardOutcome]:
+    """The outcomes of an executor whose shards are durable already (Ray's), each once `record`
+    has run for it, in this thread."""
+    with closing(outcomes):
+        for outcome in outcomes:
+            record(outcome)
+            yield outcome
+
+
+def _when_durable(outcome: ShardOutcome, finishing: Future) -> ShardOutcome:
+    """The outcome once its finishing job has returned (its error raised here)."""
+    finishing.result()
     return outcome
 
 
@@ -251,11 +283,13 @@ def _ray(tasks, previous, config, out_dir, options, bar) -> Iterator[ShardOutcom
                 ray.cancel(ref)
 
 
-def _executor_outcomes(executor, tasks, previous, config, out_dir, options, bar):
-    """The executor's outcomes, each once its shard is durable (local executors leave them
-    pending: _durable_in_order)."""
+def _executor_outcomes(executor, tasks, previous, config, out_dir, options, bar, record):
+    """The executor's outcomes, each once its shard is durable and recorded (local executors
+    leave them pending: _durable_in_order)."""
     outcomes = executor(tasks, previous, config, out_dir, options, bar)
-    return outcomes if executor is _ray else _durable_in_order(outcomes)
+    if executor is _ray:
+        return _recorded_in_order(outcomes, record)
+    return _durable_in_order(outcomes, record)
 
 
 class OutputFolderError(Exception):
@@ -322,17 +356,21 @@ def _run(
             executor = _process_pool
         else:
             executor = _serial
+
+        def record(outcome: ShardOutcome) -> None:
+            """The manifest rewritten with the outcome's shard, once that shard is durable."""
+            entries[outcome.entry.path] = outcome.entry
+            write_manifest(shards_dir, entries.values(), config_hash)
+
         with (
             tqdm(total=len(refs), unit="frame", disable=not show, desc="stages") as bar,
             # closing: on an error the executor stops at once and starts no further shard.
             closing(
-                _executor_outcomes(executor, tasks, previous, config, out_dir, options, bar)
+                _executor_outcomes(executor, tasks, previous, config, out_dir, options, bar, record)
             ) as run,
         ):
             for outcome in run:
                 outcomes.append(outcome)
-                entries[outcome.entry.path] = outcome.entry
-                write_manifest(shards_dir, entries.values(), config_hash)
                 verb = "kept" if outcome.skipped else "wrote"
                 log.info("%s %s (%d rows)", verb, outcome.entry.path, outcome.entry.rows)
         lost = remove_temporaries(shards_dir)
