@@ -37,6 +37,7 @@ from pipeline.io.manifest import (
 from pipeline.io.manifest import inputs_hash as compute_inputs_hash
 from pipeline.io.rows import frame_row
 from pipeline.io.shards import PendingFile, ShardWriter
+from pipeline.memory import keep_freed_memory
 from schemas.frames import SCHEMA_VERSION
 from stages import STAGES
 
@@ -169,8 +170,10 @@ def build_shard_task(
 
     Numeric libraries run single-threaded here: parallelism comes from running shards side by
     side, and a multi-threaded BLAS in every worker oversubscribes the cores (two workers ran
-    slower than one on a 2-core machine).
+    slower than one on a 2-core machine). glibc keeps freed memory for the next frame's arrays
+    (pipeline.memory).
     """
+    keep_freed_memory()  # per process: a pool's or Ray's worker as well as this one
     with threadpool_limits(limits=1):
         return _build_shard(task, config, out_dir, previous, force, on_frame, durable)
 
