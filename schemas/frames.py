@@ -128,8 +128,16 @@ DATASET_CONTENTS: dict[str, tuple[str, str, str, str]] = {
     "objects.occupancy": ("from LiDAR pixels", "(no objects)", "(no objects)", "all cells empty (no LiDAR)"),
 }  # fmt: skip
 
-#: Columns stored as they are: PNG and JPEG bytes gain nothing from a second compression.
+#: Columns stored as they are, without statistics: PNG and JPEG bytes gain nothing from a second
+#: compression, and their min / max answer no query. Every other column is zstd-compressed, but:
 UNCOMPRESSED_COLUMNS = ("left_png", "right_png", "disparity_png", "disparity_dense_png")
+#: float32 regression targets, stored plain: zstd takes about 15 % off them for 0.5 ms a
+#: synthetic frame (32 frames written side by side both ways, one core).
+PLAIN_COLUMNS = ("anchor_pos_box", "anchor_pos_delta")
+#: Sorted int64 index lists, delta-encoded (Parquet's DELTA_BINARY_PACKED) before zstd: most
+#: neighbouring anchors differ by one, so a value takes a bit or two. The anchors' ignore list
+#: of a synthetic frame shrinks 10x, and writing it costs less than storing it plain.
+DELTA_COLUMNS = ("anchor_pos_index", "anchor_ignore_index")
 
 
 def frame_schema(metadata: dict[bytes, bytes] | None = None) -> pa.Schema:

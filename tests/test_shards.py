@@ -21,10 +21,13 @@ from pipeline.io.manifest import QUARANTINE_NAME
 from pipeline.io.shards import column_array, read_shard_metadata
 from pipeline.runner import process_frame
 from schemas.frames import (
+    DELTA_COLUMNS,
     DESCRIPTION_KEY,
     FRAME_COLUMNS,
     OBJECT_FIELDS,
+    PLAIN_COLUMNS,
     SCHEMA_VERSION,
+    UNCOMPRESSED_COLUMNS,
     frame_schema,
 )
 from schemas.markdown import MARKDOWN_PATH, render_markdown
@@ -69,6 +72,27 @@ def test_schema_matches_and_is_described(real_shards: Path) -> None:
         sizes = [parquet.metadata.row_group(i).num_rows for i in range(parquet.num_row_groups)]
         assert all(size == 1 for size in sizes)
     assert not [p for p in (real_shards / "shards").rglob(".*")]  # no temporaries left
+
+
+def test_every_leaf_column_is_stored_as_the_schema_says(synthetic_shards: Path) -> None:
+    """Parquet takes compression, encodings and statistics per leaf column ("a.list.element"),
+    which a nested column's own name never matches: each leaf of each column is checked, and the
+    sorted anchor indices read back as written (delta-encoded)."""
+    shard = sorted(synthetic_shards.rglob("*.parquet"))[0]
+    group = pq.ParquetFile(shard).metadata.row_group(0)
+    leaves = {group.column(i).path_in_schema: group.column(i) for i in range(group.num_columns)}
+    names = [column.name for column in FRAME_COLUMNS]
+    assert {path.split(".")[0] for path in leaves} == set(names)
+    for path, leaf in leaves.items():
+        name = path.split(".")[0]
+        plain = name in UNCOMPRESSED_COLUMNS or name in PLAIN_COLUMNS
+        assert leaf.compression == ("UNCOMPRESSED" if plain else "ZSTD"), path
+        assert leaf.is_stats_set == (name not in UNCOMPRESSED_COLUMNS), path
+        assert ("DELTA_BINARY_PACKED" in leaf.encodings) == (name in DELTA_COLUMNS), path
+    assert sum(".list." in path for path in leaves) > 20  # nested leaves were looked at
+    ignored = pq.read_table(shard, columns=["anchor_ignore_index"])["anchor_ignore_index"]
+    index = np.concatenate([np.asarray(v, dtype=np.int64) for v in ignored.to_pylist()])
+    assert len(index) > 1000 and (np.diff(index) > 0).sum() == len(index) - len(ignored)
 
 
 def test_markdown_is_in_sync() -> None:

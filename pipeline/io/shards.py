@@ -2,9 +2,11 @@
 
 A shard is written to a dot-prefixed temporary in its own folder, fsynced and renamed into place,
 then the folder is fsynced: a crash never leaves a half file under a real name. Row groups hold
-exactly `row_group_frames` rows (the last may be shorter); PNG columns are stored as they are and
-everything else with zstd. Column statistics (min / max) are kept for every column but the image
-bytes, where they answer no query and cost a compare of every image (0.5 ms a KITTI frame).
+exactly `row_group_frames` rows (the last may be shorter); PNG columns are stored as they are,
+the float32 box targets plain, the sorted anchor index lists delta-encoded and then zstd'ed, and
+everything else zstd'ed (schemas.frames says why). Column statistics (min / max) are kept for
+every column but the image bytes, where they answer no query and cost a compare of every image
+(0.5 ms a KITTI frame). Parquet sets these per leaf column (parquet_leaf_paths).
 
 A file that OUT cannot take (its device is full, it is read-only, writing is not permitted)
 raises OutputError naming the file and what is wrong, and leaves no temporary behind. When the
@@ -38,7 +40,14 @@ import pyarrow.parquet as pq
 from pipeline import __version__
 from pipeline.config import PipelineConfig
 from pipeline.io.digests import new_digest
-from schemas.frames import METADATA_KEY, SCHEMA_NAME, SCHEMA_VERSION, UNCOMPRESSED_COLUMNS
+from schemas.frames import (
+    DELTA_COLUMNS,
+    METADATA_KEY,
+    PLAIN_COLUMNS,
+    SCHEMA_NAME,
+    SCHEMA_VERSION,
+    UNCOMPRESSED_COLUMNS,
+)
 from schemas.frames import frame_schema as build_frame_schema
 
 TEMPORARY_PREFIX = "."
@@ -165,6 +174,18 @@ def column_array(values: Sequence[Any], column_type: pa.DataType) -> pa.Array:
     if fixed:
         children = pa.FixedSizeListArray.from_arrays(children, type=item)
     return pa.ListArray.from_arrays(offsets, children, type=column_type)
+
+
+def parquet_leaf_paths(name: str, column_type: pa.DataType) -> list[str]:
+    """A top-level column -> the dotted paths of its Parquet leaf columns, as pyarrow writes them
+    ("objects.list.element.bbox.list.element"): the keys its per-column options (compression)
+    take; a nested column's own name matches none of its leaves."""
+    if pa.types.is_struct(column_type):
+        return [path for child in column_type
+                for path in parquet_leaf_paths(f"{name}.{child.name}", child.type)]  # fmt: skip
+    if pa.types.is_list(column_type) or pa.types.is_fixed_size_list(column_type):
+        return parquet_leaf_paths(f"{name}.list.element", column_type.value_type)
+    return [name]
 
 
 def fsync_directory(path: Path) -> None:
@@ -304,12 +325,15 @@ class ShardWriter:
         self._row_group_frames = config.shards.row_group_frames
         self._buffer: list[dict[str, Any]] = []
         self._tmp = temporary_path(path)
-        compression = {
-            name: ("NONE" if name in UNCOMPRESSED_COLUMNS else "ZSTD")
-            for name in self._schema.names
-        }
+        fields = zip(self._schema.names, self._schema, strict=True)
+        leaves = {name: parquet_leaf_paths(name, field.type) for name, field in fields}
+        stored_as_is = (*UNCOMPRESSED_COLUMNS, *PLAIN_COLUMNS)
+        compression = {path: ("NONE" if name in stored_as_is else "ZSTD")
+                       for name, paths in leaves.items() for path in paths}  # fmt: skip
         levels = {n: config.shards.zstd_level for n, c in compression.items() if c == "ZSTD"}
-        with_statistics = [n for n in self._schema.names if n not in UNCOMPRESSED_COLUMNS]
+        with_statistics = [path for name, paths in leaves.items() for path in paths
+                           if name not in UNCOMPRESSED_COLUMNS]  # fmt: skip
+        encodings = {path: "DELTA_BINARY_PACKED" for name in DELTA_COLUMNS for path in leaves[name]}
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             self._file = _MeasuringFile(self._tmp)
@@ -325,6 +349,7 @@ class ShardWriter:
             compression_level=levels,
             use_dictionary=False,
             write_statistics=with_statistics,
+            column_encoding=encodings,
         )
 
     @property
