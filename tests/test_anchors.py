@@ -245,6 +245,31 @@ def test_crop_shifts_anchors() -> None:
     np.testing.assert_allclose(got, expected, atol=1e-7)
 
 
+def test_candidates_hold_every_anchor_reaching_the_threshold() -> None:
+    """candidate_anchors against the IoU of every anchor of a small grid, for boxes far, near
+    (anchors much larger than the box are cut by column and row), huge, thin and off the image,
+    at the thresholds the targets use: never one missing, and few extra."""
+    frame = real_frame("000002")
+    config = PipelineConfig()
+    grid = AnchorGrid.for_image(frame.calib, 96, 160, config)
+    every = grid.all_boxes(np.float64).reshape(-1, 6)
+    boxes = [[60, 30, 10, 90, 50, 14.0], [20, 10, 60, 150, 90, 120.0], [-50, -20, 30, 300, 200,
+             170.0], [70, 40, 2, 74, 44, 6.0], [100, 20, 40, 180, 70, 44.0], [5, 5, 140, 30, 30,
+             150.0]]  # fmt: skip
+    templates = list(range(len(config.anchors.templates)))
+    found = 0
+    for box in boxes:
+        iou = np.nan_to_num(pairwise_iou(every, np.array([box]))[:, 0])
+        for threshold in (0.5, 0.35, 0.175, 0.0):
+            candidates = grid.candidate_anchors(np.array(box), templates, threshold)
+            reaching = np.flatnonzero(iou >= threshold if threshold > 0 else iou > 0)
+            assert np.isin(reaching, candidates).all(), (box, threshold)
+            assert (np.diff(candidates) > 0).all()
+            assert len(candidates) <= 2 * len(reaching) + 50, (box, threshold)
+            found += len(reaching)
+    assert found > 5_000
+
+
 def test_candidate_search_needs_rectified_form() -> None:
     calib = simple_calibration()
     skewed = dataclasses.replace(calib, P2=calib.P2 + [[0, 1, 0, 0], [0] * 4, [0] * 4])

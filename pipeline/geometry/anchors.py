@@ -494,6 +494,7 @@ class AnchorGrid:
         """candidate_anchors, with each anchor's reach-table column and row."""
         box = check_boxes(np.reshape(box, (1, BOX_COLUMNS)), "box")[0]
         extent = np.maximum(box[3:] - box[:3], np.finfo(np.float64).tiny)
+        box_volume = float(np.prod(extent))
         reach = self._reach
         templates = np.asarray(templates, dtype=np.int64)
         _, depth, rows, cols = self.shape
@@ -516,11 +517,26 @@ class AnchorGrid:
         f_ud, f_v = inter_ud / (extent[0] * extent[2]), inter_v / extent[1]
         columns_kept = keep(f_ud * f_v.max(axis=1, initial=0)[:, None])  # (ntk, Ws)
         rows_kept = keep(f_v * f_ud.max(axis=1, initial=0)[:, None])  # (ntk, Hs)
+        min_extent = reach.row_min_extent.reshape(-1, rows)[levels]  # (ntk, Hs)
+        if min_iou > 0:
+            # The block's bound at a column with the best I' and least A' of the rows kept (and
+            # at a row with those of the columns kept) bounds it on the whole column (row): it
+            # grows with I' and falls with A'. Columns of anchors much larger than the box go.
+            best_v = np.where(rows_kept, inter_v, 0).max(axis=1, initial=0)[:, None]
+            least_v = np.where(rows_kept, min_extent, np.inf).min(axis=1, initial=np.inf)[:, None]
+            best_ud = np.where(columns_kept, inter_ud, 0).max(axis=1, initial=0)[:, None]
+            least_ud = np.where(columns_kept, area_ud, np.inf).min(axis=1, initial=np.inf)[:, None]
+            columns_kept &= _bound_holds(inter_ud * best_v, area_ud * least_v, box_volume, min_iou)
+            rows_kept &= _bound_holds(best_ud * inter_v, least_ud * min_extent, box_volume, min_iou)
+        # Only the (t, k) with a column and a row left can hold an anchor.
+        live = np.flatnonzero(columns_kept.any(axis=1) & rows_kept.any(axis=1))
+        levels, columns_kept, rows_kept = levels[live], columns_kept[live], rows_kept[live]
+        inter_ud, area_ud = inter_ud[live], area_ud[live]
+        inter_v, min_extent = inter_v[live], min_extent[live]
         i_s, js = np.flatnonzero(columns_kept.any(axis=0)), np.flatnonzero(rows_kept.any(axis=0))
         kept = _bound_reaches(
             inter_ud[:, None, i_s], inter_v[:, js, None], area_ud[:, None, i_s],
-            reach.row_min_extent.reshape(-1, rows)[levels][:, js, None], float(np.prod(extent)),
-            min_iou,
+            min_extent[:, js, None], box_volume, min_iou,
         )  # fmt: skip
         # A flat search and two divmods: a third of the time of np.nonzero on the 3-D block.
         tk_jj, ii = np.divmod(np.flatnonzero(kept), kept.shape[2])
@@ -635,6 +651,17 @@ def _bound_reaches(
         volume *= block(min_iou * (1 - _BOUND_SLACK))
         inter *= block(1 + min_iou)
         return inter >= volume
+
+
+def _bound_holds(
+    inter: np.ndarray, volume: np.ndarray, box_volume: float, min_iou: float
+) -> np.ndarray:
+    """I' and A' (...) float64 -> (...) bool, I' / (max(A', I') + B - I') >= min_iou in float64,
+    with _bound_slack: never stricter than _bound_reaches' float32 test where that holds for the
+    exact values; NaN (invalid anchors) gives False."""
+    with np.errstate(invalid="ignore"):
+        reach = np.maximum(volume, inter) + box_volume
+        return inter * (1 + min_iou) >= min_iou * (1 - _BOUND_SLACK) * reach
 
 
 def _is_sorted(values: np.ndarray) -> bool:
