@@ -118,7 +118,7 @@ def run(frame: Frame, config: PipelineConfig, upstream: Mapping[str, Any]) -> di
         "anchor_pos_object": pos_object,
         "anchor_pos_box": pos_box.astype(np.float32),
         "anchor_pos_delta": encode(boxes[pos_object], pos_box).astype(np.float32),
-        "anchor_ignore_index": np.sort(np.concatenate([_NO_INDEX, *(m.ignored for m in matches)])),
+        "anchor_ignore_index": _sorted_union([m.ignored for m in matches]),
     }
 
 
@@ -153,10 +153,8 @@ def _match_class(
             ignored.append(near.index[near.iou >= negative_iou])
     ignored += [grid.anchors_inside(region, templates) for region in regions]
     match = _assign(grid, candidates, negative_iou)
-    ignore = np.sort(np.concatenate([match.ignored, *ignored]))
-    ignore = ignore[np.r_[True, ignore[1:] != ignore[:-1]]] if len(ignore) else ignore
     return match._replace(
-        ignored=ignore[~np.isin(ignore, match.positive, assume_unique=True)],
+        ignored=_without(_sorted_union([match.ignored, *ignored]), match.positive),
         best_iou={c.row: float(c.iou.max(initial=0.0)) for c in candidates},
     )
 
@@ -185,6 +183,28 @@ def _assign(grid: AnchorGrid, candidates: list[_Candidates], negative_iou: float
         positive[at], row[at] = True, forced_row
     between = anchor[(iou >= negative_iou) & ~positive]
     return _Match(anchor[positive], row[positive], grid.boxes(anchor[positive]), between, {})
+
+
+def _sorted_union(parts: list[np.ndarray]) -> np.ndarray:
+    """Sorted arrays of distinct flat indices -> (n,) int64 their sorted union, each index once.
+    A stable sort (timsort for int64) merges the sorted runs rather than sorting anew."""
+    parts = [part for part in parts if len(part)]
+    if len(parts) <= 1:
+        return parts[0] if parts else _NO_INDEX
+    union = np.sort(np.concatenate(parts), kind="stable")
+    return union[np.r_[True, union[1:] != union[:-1]]]
+
+
+def _without(index: np.ndarray, removed: np.ndarray) -> np.ndarray:
+    """index (n,) and removed (m,) sorted distinct int64 -> index without the values in removed;
+    m is small (the positives), so each is looked up rather than every index searched."""
+    if not len(index) or not len(removed):
+        return index
+    at = np.searchsorted(index, removed)
+    found = at[(at < len(index)) & (index[np.minimum(at, len(index) - 1)] == removed)]
+    keep = np.ones(len(index), dtype=bool)
+    keep[found] = False
+    return index[keep]
 
 
 def _column_region(bbox: np.ndarray) -> np.ndarray:
