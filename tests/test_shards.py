@@ -93,6 +93,10 @@ def test_every_leaf_column_is_stored_as_the_schema_says(synthetic_shards: Path) 
     ignored = pq.read_table(shard, columns=["anchor_ignore_index"])["anchor_ignore_index"]
     index = np.concatenate([np.asarray(v, dtype=np.int64) for v in ignored.to_pylist()])
     assert len(index) > 1000 and (np.diff(index) > 0).sum() == len(index) - len(ignored)
+    query = (
+        f"select sum(len(anchor_ignore_index)), sum(list_sum(anchor_ignore_index)) from '{shard}'"
+    )
+    assert duckdb.sql(query).fetchall() == [(len(index), int(index.sum()))]  # DuckDB reads them
 
 
 def test_markdown_is_in_sync() -> None:
