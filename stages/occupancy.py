@@ -48,8 +48,7 @@ def run(frame: Frame, config: PipelineConfig, upstream: Mapping[str, Any]) -> di
     for n in np.flatnonzero(in_volume):
         near = points[_row_slice(points, uvd_min[n, 1], uvd_max[n, 1])]
         near = near[_in_uv_box(near, uvd_min[n], uvd_max[n])]
-        rois[n] = disparity_roi(near, uvd_min[n], uvd_max[n], resolution)
-        cells, inside_counts[n] = occupancy_grid(near, uvd_min[n], uvd_max[n], resolution)
+        cells, inside_counts[n], rois[n] = object_cells(near, uvd_min[n], uvd_max[n], resolution)
         occupancy[n] = pack_occupancy(cells)
     return {
         "objects.occupancy": occupancy,
@@ -58,32 +57,25 @@ def run(frame: Frame, config: PipelineConfig, upstream: Mapping[str, Any]) -> di
     }
 
 
-def occupancy_grid(
+def object_cells(
     points: np.ndarray, uvd_min: np.ndarray, uvd_max: np.ndarray, resolution: int
-) -> tuple[np.ndarray, int]:
-    """points (M, 3) (u, v, d) px, box uvd_min (3,), uvd_max (3,) px -> (R, R, R) bool (d, v, u)
-    occupied cells, and the number of points inside the box."""
-    inside = np.all((points >= uvd_min) & (points <= uvd_max), axis=1)
-    cells = [_cell_index(points[inside, axis], uvd_min[axis], uvd_max[axis], resolution)
-             for axis in (2, 1, 0)]  # fmt: skip
-    grid = np.zeros((resolution,) * 3, dtype=bool)
-    grid[tuple(cells)] = True
-    return grid, int(inside.sum())
-
-
-def disparity_roi(
-    points: np.ndarray, uvd_min: np.ndarray, uvd_max: np.ndarray, resolution: int
-) -> np.ndarray:
-    """points (M, 3) (u, v, d) px, box px -> (R*R,) float32 C-order (v, u) mean d px, 0 = none;
-    points outside the box's u/v extent are left out, whatever their d."""
-    in_uv = _in_uv_box(points, uvd_min, uvd_max)
-    cell = np.ravel_multi_index(
-        [_cell_index(points[in_uv, axis], uvd_min[axis], uvd_max[axis], resolution)
-         for axis in (1, 0)], (resolution, resolution),
-    )  # fmt: skip
-    sums = np.bincount(cell, weights=points[in_uv, 2], minlength=resolution**2)
+) -> tuple[np.ndarray, int, np.ndarray]:
+    """points (M, 3) (u, v, d) px inside the box's closed u/v extent, box uvd_min (3,), uvd_max
+    (3,) px -> the (R, R, R) bool (d, v, u) occupied cells and the number of points inside the
+    box (its d extent too), and the (R*R,) float32 C-order (v, u) mean d px of all the points
+    (whatever their d), 0 where none. A point's u and v cells serve both."""
+    u_cell, v_cell = (_cell_index(points[:, axis], uvd_min[axis], uvd_max[axis], resolution)
+                      for axis in (0, 1))  # fmt: skip
+    d = points[:, 2]
+    cell = v_cell * resolution + u_cell
+    sums = np.bincount(cell, weights=d, minlength=resolution**2)
     counts = np.bincount(cell, minlength=resolution**2)
-    return np.where(counts > 0, sums / np.maximum(counts, 1), 0.0).astype(np.float32)
+    roi = np.where(counts > 0, sums / np.maximum(counts, 1), 0.0).astype(np.float32)
+    inside = (d >= uvd_min[2]) & (d <= uvd_max[2])
+    grid = np.zeros((resolution,) * 3, dtype=bool)
+    d_cell = _cell_index(d[inside], uvd_min[2], uvd_max[2], resolution)
+    grid[d_cell, v_cell[inside], u_cell[inside]] = True
+    return grid, int(inside.sum()), roi
 
 
 def _cell_index(values: np.ndarray, low: float, high: float, resolution: int) -> np.ndarray:
