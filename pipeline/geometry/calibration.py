@@ -179,8 +179,16 @@ def depth_from_disparity(
 def uvd_of_stereo_rows(image: np.ndarray) -> np.ndarray:
     """image (N, 5) homogeneous Calibration.stereo_rows @ [X, 1] -> (N, 3) float64 (u px, v px,
     d px) in image 2: u = a / w, v = b / w with (a, b, w) of P2, d = u - a' / w' with P3's."""
-    u_left = image[:, 0] / image[:, 2]
-    return np.stack([u_left, image[:, 1] / image[:, 2], u_left - image[:, 3] / image[:, 4]], axis=1)
+    return np.stack(uvd_of_stereo_columns(*(image[:, c] for c in range(5))), axis=1)
+
+
+def uvd_of_stereo_columns(
+    a: np.ndarray, b: np.ndarray, w: np.ndarray, a_right: np.ndarray, w_right: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The five (N,) columns of uvd_of_stereo_rows' image -> u, v, d (N,) float64 px, its values:
+    for callers that hold the columns apart (a gather of each is faster than of (N, 5) rows)."""
+    u_left = a / w
+    return u_left, b / w, u_left - a_right / w_right
 
 
 def project(P: np.ndarray, rect: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
