@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -37,6 +36,7 @@ from model.metrics.kitti_ap import (
 from pipeline.io.calib import read_calibration
 from pipeline.io.errors import InputError
 from pipeline.io.labels import ObjectLabels, read_labels
+from pipeline.io.shards import atomic_write_bytes
 
 EXIT_BAD_INPUT = 2
 
@@ -52,11 +52,8 @@ def _files(directory: Path, suffix: str, what: str) -> list[Path]:
 
 
 def _write_json(path: Path, data: object) -> None:
-    """Write data as JSON atomically (a dot-prefixed temporary, then a rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.tmp")
-    temporary.write_text(json.dumps(data, indent=2) + "\n")
-    os.replace(temporary, path)
+    """Write data as JSON durably and atomically (pipeline.io.shards.atomic_write_bytes)."""
+    atomic_write_bytes(path, (json.dumps(data, indent=2) + "\n").encode())
 
 
 # ----------------------------------------------------------------------------- kitti

@@ -13,9 +13,8 @@ it. Locally (serial or pool) a shard's closing fsync and rename run on a thread 
 while the next shard is built (pipeline.io.shards.finish_file), followed on that thread by the
 manifest's rewrite, so a shard enters the manifest only once they are done and the run's own
 thread never waits for the device; Ray workers, which may sit on other machines, finish their
-own. The run
-holds OUT/.lock, removes a killed run's temporaries first, rewrites the manifest after every
-shard, and writes _SUCCESS last (not when a stage failed: see pipeline.runner).
+own. The run holds OUT/.lock, removes a killed run's temporaries first, rewrites the manifest
+after every shard, and writes _SUCCESS last (not when a stage failed: see pipeline.runner).
 
 Frames lost to a stage's bug are listed, with tracebacks, in OUT/errors.jsonl and counted apart
 (RunSummary.frames_failed). An OUT that cannot take the output (full, read-only, not writable)

@@ -656,9 +656,9 @@ def _bound_reaches(
 def _bound_holds(
     inter: np.ndarray, volume: np.ndarray, box_volume: float, min_iou: float
 ) -> np.ndarray:
-    """I' and A' (...) float64 -> (...) bool, I' / (max(A', I') + B - I') >= min_iou in float64,
-    with _bound_slack: never stricter than _bound_reaches' float32 test where that holds for the
-    exact values; NaN (invalid anchors) gives False."""
+    """I' and A' (...) float64 -> (...) bool, I' / (max(A', I') + B - I') >= min_iou, in float64
+    with the relative slack of _BOUND_SLACK: it holds wherever the exact bound does, so no anchor
+    reaching min_iou is dropped; NaN (invalid anchors) gives False."""
     with np.errstate(invalid="ignore"):
         reach = np.maximum(volume, inter) + box_volume
         return inter * (1 + min_iou) >= min_iou * (1 - _BOUND_SLACK) * reach
