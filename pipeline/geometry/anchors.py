@@ -580,9 +580,10 @@ class AnchorGrid:
         """region (6,) px (bounds may be +-inf) -> (n,) int64 sorted flat indices of the anchors
         of the given templates (sorted), k >= 1, whose centre (u, v, s_d*k + o_t) lies in the
         closed region."""
+        j, i = self._rows_columns_inside(region)
         out = [_NO_VOXELS]
         for t in templates:
-            k, j, i = self._levels_rows_columns_inside(region, t)
+            k = self._levels_inside(region, t)
             out.append(self.flatten(t, k[:, None, None], j[None, :, None], i).reshape(-1))
         return np.concatenate(out)
 
@@ -595,10 +596,11 @@ class AnchorGrid:
         hundreds of thousands)."""
         out = [_NO_VOXELS]
         for t in templates:
-            d = self.anchor_disparities(t)
-            if not (self._reach.level_invalid[t] & (d >= region[2]) & (d <= region[5])).any():
-                continue  # most regions: no level of the template there has invalid anchors
-            k, j, i = self._levels_rows_columns_inside(region, t)
+            k = self._levels_inside(region, t)
+            k = k[self._reach.level_invalid[t, k]]  # most regions: no level with invalid anchors
+            if not len(k):
+                continue
+            j, i = self._rows_columns_inside(region)
             invalid = ~self.valid_columns(t)[k[:, None], i]  # (nk, ni)
             levels = np.flatnonzero(invalid.any(axis=1))
             if not len(levels) or not len(j):
@@ -609,18 +611,20 @@ class AnchorGrid:
             out.append(self.flatten(t, k[levels][at_k], j[at_j], i[at_i]))
         return np.concatenate(out)
 
-    def _levels_rows_columns_inside(
-        self, region: np.ndarray, template: int
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """region (6,) px -> levels k >= 1, rows j and columns i (each sorted int64) where the
-        template's anchor centres (u, v, s_d*k + o_t) lie in the closed region (anchors_inside)."""
+    def _levels_inside(self, region: np.ndarray, template: int) -> np.ndarray:
+        """region (6,) px -> (nk,) int64 sorted levels k >= 1 whose anchor centre d of the
+        template, s_d*k + o_t, lies in the region's closed d extent."""
+        d = self.anchor_disparities(template)
+        return np.flatnonzero((np.arange(len(d)) > 0) & (d >= region[2]) & (d <= region[5]))
+
+    def _rows_columns_inside(self, region: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """region (6,) px -> rows j and columns i (each sorted int64) whose anchor centres v and
+        u lie in its closed v and u extents (the same for every template)."""
         region = np.asarray(region, dtype=np.float64).reshape(BOX_COLUMNS)
         u, v, _ = self.axis_centres
-        d = self.anchor_disparities(template)
-        k = np.flatnonzero((np.arange(len(d)) > 0) & (d >= region[2]) & (d <= region[5]))
         j = np.flatnonzero((v >= region[1]) & (v <= region[4]))
         i = np.flatnonzero((u >= region[0]) & (u <= region[3]))
-        return k, j, i
+        return j, i
 
 
 def _bound_reaches(
