@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import errno
+import os
+import shutil
 from pathlib import Path
 
 #: The real KITTI object sample frames the repository carries (provenance in its README).
@@ -35,3 +38,32 @@ def make_stereo_dataset(kitti_object: Path, root: Path, frames: int) -> Path:
         (root / "training" / "velodyne" / f"{frame_id}.bin").write_bytes(trimmed)
         (root / "training" / "label_2" / f"{frame_id}.txt").write_text(label)
     return root
+
+
+def repeat_frames(source: Path, root: Path, frames: int) -> Path:
+    """A KITTI layout of `frames` training frames, frame i being source's training frame
+    i mod n (sorted ids), every one of its files (each folder the source has) a hard link, or a
+    copy where the two folders cannot share files. For runs longer than the distinct frames at
+    hand: nothing in the pipeline keys on a file's content, so a repeat costs what its first
+    did. Returns root."""
+    folders = sorted(p for p in (source / "training").iterdir() if p.is_dir())
+    files = {folder.name: {p.stem: p for p in folder.iterdir()} for folder in folders}
+    ids = sorted(files["image_2"])
+    for folder in folders:
+        (root / "training" / folder.name).mkdir(parents=True, exist_ok=True)
+    for index in range(frames):
+        frame_id = ids[index % len(ids)]
+        for name, by_id in files.items():
+            if frame_id in by_id:
+                original = by_id[frame_id]
+                _link_or_copy(original, root / "training" / name / f"{index:06d}{original.suffix}")
+    return root
+
+
+def _link_or_copy(original: Path, path: Path) -> None:
+    try:
+        os.link(original, path)
+    except OSError as error:
+        if error.errno not in (errno.EXDEV, errno.EPERM, errno.EMLINK):
+            raise
+        shutil.copyfile(original, path)

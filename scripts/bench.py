@@ -1,8 +1,9 @@
 """`make bench`: stage and end-to-end speed, scaling, peak memory and shard size; writes bench.json.
 
 Measured on the shared real stereo frame repeated to a useful count and on the synthetic set
-(its generation excluded). Numbers are medians of per-frame times within one run; ratios are
-taken within the same run, since these machines are shared and noisy. It also measures the
+(its generation excluded). Stage numbers are medians of per-frame times within one run; whole
+runs alternate one worker, all cores and the machine's own pure-CPU speedup in rounds, and
+ratios are taken within a round, since these machines are shared and noisy. It also measures the
 per-frame cost and bytes of the kitti-raw and Scene Flow layouts (their synthetic layouts), and
 projects from all of it the time to build whole datasets on 8, 64 and 512 cores (scale_projection).
 The side-by-side comparison with other scripts is scripts/bench_peers.py (`make bench-peers`).
@@ -21,6 +22,7 @@ import sys
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import ExitStack
 from pathlib import Path
 
 from threadpoolctl import threadpool_limits
@@ -29,14 +31,14 @@ PROJECT_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(PROJECT_ROOT))
 
 from pipeline.config import PipelineConfig  # noqa: E402
-from pipeline.engine import RunOptions, run_pipeline  # noqa: E402
+from pipeline.engine import RunOptions, RunSummary, run_pipeline  # noqa: E402
 from pipeline.io.kitti import discover_frames, read_frame  # noqa: E402
 from pipeline.io.kitti_raw import discover_raw  # noqa: E402
 from pipeline.io.refs import FrameRef  # noqa: E402
 from pipeline.io.rows import frame_row  # noqa: E402
 from pipeline.io.sceneflow import discover_sceneflow  # noqa: E402
 from pipeline.io.shards import ShardWriter  # noqa: E402
-from pipeline.testdata import SAMPLE_KITTI_OBJECT, make_stereo_dataset  # noqa: E402
+from pipeline.testdata import SAMPLE_KITTI_OBJECT, make_stereo_dataset, repeat_frames  # noqa: E402
 from stages import STAGES  # noqa: E402
 
 KITTI_OBJECT = SAMPLE_KITTI_OBJECT
@@ -52,8 +54,19 @@ SOURCE_FRAMES = 4
 DATASETS = (("KITTI object", 7_481, "real"), ("Eigen raw train", 22_000, "kitti-raw"),
             ("Scene Flow", 35_000, "sceneflow"))  # fmt: skip
 PROJECTION_CORES = (8, 64, 512)
-#: The machine's own scaling (machine_scaling): rounds, and a spin of about half a second.
-MACHINE_ROUNDS = 3
+#: Frames of the end-to-end runs, the distinct sets (--frames, --synthetic-frames) repeated
+#: (repeat_frames): 32 and 16 shards, 16 and 8 a worker on two cores, so that each pool
+#: worker's own start-up (a forked process faulting in its working set: its first shard took
+#: 0.40-0.48 s against 0.29 s a shard after) and the last shards' imbalance are spread over its
+#: work as a dataset's thousands of frames spread them. On `make bench`'s earlier 256 and 128
+#: frames (4 and 2 shards a worker) they were a twentieth to a tenth of a run.
+SCALING_FRAMES = {"real": 1024, "synthetic": 512}
+#: Alternating rounds of one worker, all cores and the machine's own speedup (end_to_end).
+SCALING_ROUNDS = 3
+#: Where end_to_end writes shards to RAM (tmpfs), and the free space it wants there, in runs.
+RAM_FOLDER = Path("/dev/shm")
+RAM_HEADROOM = 1.5
+#: A spin of about half a second (_machine_round).
 SPIN_ITERATIONS = 5_000_000
 #: Storage the projection assumes, bytes/s: one shared file server on 10 GbE for all cores, or
 #: local NVMe on every 8-core node (bandwidth grows with the nodes).
@@ -109,29 +122,87 @@ def _stage_times(data: Path, config: PipelineConfig, out: Path) -> dict[str, flo
     return result
 
 
-def end_to_end(data: Path, workers: int) -> dict[str, float]:
-    """Frames per second of a whole run (all stages, shard writing) with this many workers, warm:
-    after a first run of the same frames in this process, whose own rate is `cold_frames_per_second`
-    (it pays each process's one-time costs: pyarrow's first array imports pandas, the 3D-RPN's
-    search tables of each calibration; a dataset's thousands of frames a worker amortise them).
+def end_to_end(data: Path, cores: int, pool: ProcessPoolExecutor) -> dict:
+    """Frames per second of whole runs (all stages, shard writing) on one worker and on `cores`,
+    and the speedup, warm and in alternating rounds; the same with the shards written to RAM.
+
+    First one run of each (the one-worker one, the first of these frames, gives
+    `cold_frames_per_second`: it pays a process's one-time costs, pyarrow's first array
+    importing pandas and the 3D-RPN's search tables of each calibration). Then SCALING_ROUNDS
+    rounds, each timing one worker and `cores` workers writing to a temporary folder (the disk
+    a user's run writes to), the same writing to RAM (RAM_FOLDER, `output_in_ram`: the
+    pipeline's own scaling, without the storage's cost of taking the bytes) and the machine's
+    own pure-CPU speedup (`_machine_round`, on `pool`), so that a slow stretch of this shared
+    host weighs on the round it falls in, not on one side of a ratio: rates are medians over the
+    rounds, speedups the medians of the rounds' own ratios.
 
     The default shard layout (ShardConfig: 32 frames a shard, 8 a row group), as users get it;
     each run writes into a folder of its own, as a first build does (rebuilding over existing
-    shards adds the removal of the old files).
+    shards adds the removal of the old files). The set is long enough (SCALING_FRAMES) for each
+    pool worker's own start-up to be spread as a dataset spreads it.
     """
     refs = discover_frames(data)
-    options = RunOptions(workers=workers, force=True, progress=False)
     config = PipelineConfig()
-    with tempfile.TemporaryDirectory() as tmp:
-        cold = run_pipeline(refs, Path(tmp) / "cold", config, options)
-        summary = run_pipeline(refs, Path(tmp) / "warm", config, options)
+    machine_ratios = []
+    with ExitStack() as stack:
+        folders = {"disk": Path(stack.enter_context(tempfile.TemporaryDirectory()))}
+        cold, summary = _timed_run(refs, config, 1, folders["disk"])
+        _timed_run(refs, config, cores, folders["disk"])
+        ram_problem = _ram_problem(summary.bytes)
+        if ram_problem is None:
+            ram = stack.enter_context(tempfile.TemporaryDirectory(dir=RAM_FOLDER))
+            folders["ram"] = Path(ram)
+        rates = {(where, workers): [] for where in folders for workers in (1, cores)}
+        for _ in range(SCALING_ROUNDS):
+            for (where, workers), values in rates.items():
+                values.append(_timed_run(refs, config, workers, folders[where])[0])
+            machine_ratios.append(_machine_round(cores, pool))
+    result = {
+        **_scaling(rates, "disk", cores),
+        "machine_all_cores_speedup": statistics.median(machine_ratios),
+        "machine_all_cores_speedup_rounds": machine_ratios,
+        "output_in_ram": _scaling(rates, "ram", cores) if "ram" in folders else
+                         {"skipped": ram_problem},
+    }  # fmt: skip
+    result["one_worker"].update(
+        frames=summary.frames_done,
+        cold_frames_per_second=cold,
+        shard_bytes_per_frame=summary.bytes / summary.frames_done,
+        input_bytes_per_frame=input_bytes(refs) / len(refs),
+    )
+    return result
+
+
+def _timed_run(
+    refs: list[FrameRef], config: PipelineConfig, workers: int, folder: Path
+) -> tuple[float, RunSummary]:
+    """One whole run into a fresh folder under `folder` (removed after) -> frames/s, summary."""
+    options = RunOptions(workers=workers, force=True, progress=False)
+    summary = run_pipeline(refs, folder / "run", config, options)
+    shutil.rmtree(folder / "run")
+    return summary.frames_done / summary.seconds, summary
+
+
+def _ram_problem(run_bytes: int) -> str | None:
+    """Why a run's shards cannot be written to RAM_FOLDER here (missing, or too small for
+    RAM_HEADROOM times a run's bytes, as a container's 64 MB /dev/shm is), or None."""
+    if not RAM_FOLDER.is_dir():
+        return f"no {RAM_FOLDER}"
+    free = shutil.disk_usage(RAM_FOLDER).free
+    if free < RAM_HEADROOM * run_bytes:
+        return f"{RAM_FOLDER} has {free / 1e9:.2f} GB free, a run writes {run_bytes / 1e9:.2f} GB"
+    return None
+
+
+def _scaling(rates: dict[tuple[str, int], list[float]], where: str, cores: int) -> dict:
+    """The rounds' rates of one output folder -> medians and speedups (end_to_end)."""
+    one, every = rates[where, 1], rates[where, cores]
+    ratios = [b / a for a, b in zip(one, every, strict=True)]
     return {
-        "frames": summary.frames_done,
-        "seconds": summary.seconds,
-        "frames_per_second": summary.frames_done / summary.seconds,
-        "cold_frames_per_second": cold.frames_done / cold.seconds,
-        "shard_bytes_per_frame": summary.bytes / summary.frames_done,
-        "input_bytes_per_frame": input_bytes(refs) / len(refs),
+        "one_worker": {"frames_per_second": statistics.median(one), "rounds": one},
+        "all_cores": {"frames_per_second": statistics.median(every), "rounds": every},
+        "all_cores_speedup": statistics.median(ratios),
+        "all_cores_speedup_rounds": ratios,
     }
 
 
@@ -208,23 +279,18 @@ def _spin(iterations: int) -> int:
     return total
 
 
-def machine_scaling(cores: int) -> float:
-    """This machine's own all-cores speedup on a job with no I/O and nothing shared (one spin a
-    core, serially and then in a pool of `cores` processes; median of MACHINE_ROUNDS): the ceiling
-    the pipeline's speedup is read against. Virtual cores that share a physical one, or a busy
-    host, give well under `cores`."""
-    ratios = []
-    with ProcessPoolExecutor(max_workers=cores) as pool:
-        list(pool.map(_spin, [1] * cores))  # start the workers outside the timing
-        for _ in range(MACHINE_ROUNDS):
-            start = time.perf_counter()
-            for _ in range(cores):
-                _spin(SPIN_ITERATIONS)
-            serial = time.perf_counter() - start
-            start = time.perf_counter()
-            list(pool.map(_spin, [SPIN_ITERATIONS] * cores))
-            ratios.append(serial / (time.perf_counter() - start))
-    return statistics.median(ratios)
+def _machine_round(cores: int, pool: ProcessPoolExecutor) -> float:
+    """One round of this machine's own all-cores speedup on a job with no I/O and nothing
+    shared: one spin a core, serially here and then at once on `pool` (`cores` processes,
+    started already). The ceiling the pipeline's speedup is read against: virtual cores that
+    share a physical one, or a busy host, give well under `cores`."""
+    start = time.perf_counter()
+    for _ in range(cores):
+        _spin(SPIN_ITERATIONS)
+    serial = time.perf_counter() - start
+    start = time.perf_counter()
+    list(pool.map(_spin, [SPIN_ITERATIONS] * cores))
+    return serial / (time.perf_counter() - start)
 
 
 def peak_memory_mb(data: Path) -> float:
@@ -265,6 +331,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--frames", type=int, default=256, help="repeated real frames")
     parser.add_argument("--synthetic-frames", type=int, default=128)
+    parser.add_argument("--scaling-frames", type=int, nargs=2, metavar=("REAL", "SYNTHETIC"),
+                        default=(SCALING_FRAMES["real"], SCALING_FRAMES["synthetic"]),
+                        help="frames of the end-to-end runs, the sets repeated")  # fmt: skip
     parser.add_argument("--json", default="bench.json")
     args = parser.parse_args()
     from pipeline.synthetic import generate_synthetic_kitti
@@ -277,16 +346,20 @@ def main() -> None:
         generate_synthetic_kitti(synthetic, num_frames=args.synthetic_frames, progress=False)
         cores = os.cpu_count() or 1
         report: dict = {"machine": machine(), "sets": {}}
-        report["machine_all_cores_speedup"] = machine_scaling(cores)
-        for name, data in (("real", real), ("synthetic", synthetic)):
-            one = end_to_end(data, 1)
-            every = end_to_end(data, cores)
-            report["sets"][name] = {
-                "stages_ms_per_frame": stage_times(data, PipelineConfig()),
-                "one_worker": one,
-                "all_cores": every,
-                "all_cores_speedup": every["frames_per_second"] / one["frames_per_second"],
-            }
+        with ProcessPoolExecutor(max_workers=cores) as spinners:
+            list(spinners.map(_spin, [1] * cores))  # start the workers outside the timing
+            for name, data in (("real", real), ("synthetic", synthetic)):
+                frames = dict(zip(SCALING_FRAMES, args.scaling_frames, strict=True))[name]
+                long = repeat_frames(data, work / f"{name}_long", frames)
+                result = end_to_end(long, cores, spinners)
+                report["sets"][name] = {
+                    "stages_ms_per_frame": stage_times(data, PipelineConfig()),
+                    **result,
+                }
+        every_round = [
+            r for s in report["sets"].values() for r in s["machine_all_cores_speedup_rounds"]
+        ]
+        report["machine_all_cores_speedup"] = statistics.median(every_round)
         report["peak_memory_mb"] = {
             f"{args.frames // 10}_frames": peak_memory_mb(small),
             f"{args.frames}_frames": peak_memory_mb(real),
@@ -301,15 +374,19 @@ def main() -> None:
 
 
 def targets(report: dict) -> dict[str, dict]:
-    """Each target of issue 13 with its measured value and whether it is met."""
+    """Each target of issue 13 with its measured value and whether it is met; the speedups with
+    the shards written to RAM beside them, where measured."""
     sets = report["sets"]
     measured = {
         "real_one_worker_fps": (sets["real"]["one_worker"]["frames_per_second"], TARGET_REAL_FPS),
         "synthetic_one_worker_fps": (sets["synthetic"]["one_worker"]["frames_per_second"],
                                      TARGET_SYNTHETIC_FPS),
-        "real_all_cores_speedup": (sets["real"]["all_cores_speedup"], TARGET_SPEEDUP),
-        "synthetic_all_cores_speedup": (sets["synthetic"]["all_cores_speedup"], TARGET_SPEEDUP),
     }  # fmt: skip
+    for name, result in sets.items():
+        measured[f"{name}_all_cores_speedup"] = (result["all_cores_speedup"], TARGET_SPEEDUP)
+        if "all_cores_speedup" in result["output_in_ram"]:
+            ram = result["output_in_ram"]["all_cores_speedup"]
+            measured[f"{name}_all_cores_speedup_to_ram"] = (ram, TARGET_SPEEDUP)
     return {name: {"measured": value, "target": target, "met": value >= target}
             for name, (value, target) in measured.items()}  # fmt: skip
 
@@ -322,13 +399,27 @@ def print_table(report: dict) -> None:
         for stage, value in result["stages_ms_per_frame"].items():
             unit = "B" if stage.endswith("bytes_per_frame") else "ms"
             print(f"  {stage:<24}{value:>12.1f} {unit}")
-        one, every = result["one_worker"], result["all_cores"]
         print(
-            f"  end to end, 1 worker    {one['frames_per_second']:>9.1f} frames/s "
-            f"(first run in the process: {one['cold_frames_per_second']:.1f})"
+            f"  end to end, {result['one_worker']['frames']} frames, medians of "
+            f"{SCALING_ROUNDS} alternating rounds:"
         )
-        print(f"  end to end, all cores   {every['frames_per_second']:>9.1f} frames/s "
-              f"({result['all_cores_speedup']:.2f}x)")  # fmt: skip
+        print(f"  1 worker, first run     {result['one_worker']['cold_frames_per_second']:>9.1f} "
+              "frames/s")  # fmt: skip
+        ram = result["output_in_ram"]
+        for label, scaling in (("", result), (", to RAM", ram)):
+            if "skipped" in scaling:
+                print(f"  shards to RAM: skipped ({scaling['skipped']})")
+                continue
+            rounds = ", ".join(f"{r:.2f}x" for r in scaling["all_cores_speedup_rounds"])
+            print(
+                f"  {'1 worker' + label:<24}{scaling['one_worker']['frames_per_second']:>9.1f} "
+                "frames/s"
+            )
+            print(f"  {'all cores' + label:<24}{scaling['all_cores']['frames_per_second']:>9.1f} "
+                  f"frames/s ({scaling['all_cores_speedup']:.2f}x; rounds {rounds})")  # fmt: skip
+        machine_rounds = ", ".join(f"{r:.2f}x" for r in result["machine_all_cores_speedup_rounds"])
+        print(f"  the machine, pure CPU   {result['machine_all_cores_speedup']:>9.2f}x "
+              f"(rounds {machine_rounds})")  # fmt: skip
     print("\npeak memory (one worker):")
     for name, value in report["peak_memory_mb"].items():
         print(f"  {name:<24}{value:>9.0f} MB")
@@ -340,7 +431,7 @@ def print_table(report: dict) -> None:
     print("\ntargets:")
     for name, target in report["targets"].items():
         verdict = "met" if target["met"] else "NOT met"
-        print(f"  {name:<30}{target['measured']:>8.2f} (target {target['target']}: {verdict})")
+        print(f"  {name:<36}{target['measured']:>8.2f} (target {target['target']}: {verdict})")
     print("\nprojection, minutes (shared 10 GbE store / local NVMe per 8-core node), bound by:")
     for row in report["scale_projection"]:
         print(f"  {row['dataset']:<16}{row['frames']:>7} frames {row['cores']:>4} cores  "
