@@ -23,6 +23,7 @@ import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import ExitStack
+from dataclasses import dataclass
 from pathlib import Path
 
 from threadpoolctl import threadpool_limits
@@ -66,6 +67,8 @@ SCALING_ROUNDS = 3
 #: Where end_to_end writes shards to RAM (tmpfs), and the free space it wants there, in runs.
 RAM_FOLDER = Path("/dev/shm")
 RAM_HEADROOM = 1.5
+#: /proc/stat's steal column (time the hypervisor ran something else on a virtual CPU).
+STEAL_FIELD = 7
 #: A spin of about half a second (_machine_round).
 SPIN_ITERATIONS = 5_000_000
 #: Storage the projection assumes, bytes/s: one shared file server on 10 GbE for all cores, or
@@ -146,41 +149,67 @@ def end_to_end(data: Path, cores: int, pool: ProcessPoolExecutor) -> dict:
     machine_ratios = []
     with ExitStack() as stack:
         folders = {"disk": Path(stack.enter_context(tempfile.TemporaryDirectory()))}
-        cold, summary = _timed_run(refs, config, 1, folders["disk"])
+        first = _timed_run(refs, config, 1, folders["disk"])
         _timed_run(refs, config, cores, folders["disk"])
+        summary = first.summary
         ram_problem = _ram_problem(summary.bytes)
         if ram_problem is None:
             ram = stack.enter_context(tempfile.TemporaryDirectory(dir=RAM_FOLDER))
             folders["ram"] = Path(ram)
-        rates = {(where, workers): [] for where in folders for workers in (1, cores)}
+        runs = {(where, workers): [] for where in folders for workers in (1, cores)}
         for _ in range(SCALING_ROUNDS):
-            for (where, workers), values in rates.items():
-                values.append(_timed_run(refs, config, workers, folders[where])[0])
+            for (where, workers), timed in runs.items():
+                timed.append(_timed_run(refs, config, workers, folders[where]))
             machine_ratios.append(_machine_round(cores, pool))
     result = {
-        **_scaling(rates, "disk", cores),
+        **_scaling(runs, "disk", cores),
         "machine_all_cores_speedup": statistics.median(machine_ratios),
         "machine_all_cores_speedup_rounds": machine_ratios,
-        "output_in_ram": _scaling(rates, "ram", cores) if "ram" in folders else
+        "output_in_ram": _scaling(runs, "ram", cores) if "ram" in folders else
                          {"skipped": ram_problem},
     }  # fmt: skip
     result["one_worker"].update(
         frames=summary.frames_done,
-        cold_frames_per_second=cold,
+        cold_frames_per_second=first.frames_per_second,
         shard_bytes_per_frame=summary.bytes / summary.frames_done,
         input_bytes_per_frame=input_bytes(refs) / len(refs),
     )
     return result
 
 
+@dataclass(frozen=True)
+class TimedRun:
+    """One whole run of end_to_end's."""
+
+    frames_per_second: float
+    stolen_cores: float | None  # cores' worth of time the hypervisor took (steal), None off Linux
+    summary: RunSummary
+
+
 def _timed_run(
     refs: list[FrameRef], config: PipelineConfig, workers: int, folder: Path
-) -> tuple[float, RunSummary]:
-    """One whole run into a fresh folder under `folder` (removed after) -> frames/s, summary."""
+) -> TimedRun:
+    """One whole run into a fresh folder under `folder` (removed after)."""
     options = RunOptions(workers=workers, force=True, progress=False)
+    before = _cpu_times()
     summary = run_pipeline(refs, folder / "run", config, options)
+    after = _cpu_times()
     shutil.rmtree(folder / "run")
-    return summary.frames_done / summary.seconds, summary
+    stolen = None
+    if before and after:
+        elapsed = [b - a for a, b in zip(before, after, strict=True)]
+        stolen = (os.cpu_count() or 1) * elapsed[STEAL_FIELD] / max(1, sum(elapsed))
+    return TimedRun(summary.frames_done / summary.seconds, stolen, summary)
+
+
+def _cpu_times() -> list[int] | None:
+    """The whole machine's CPU time by state since boot (/proc/stat's first line: user, nice,
+    system, idle, iowait, irq, softirq, steal; clock ticks), or None where there is none."""
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()
+    except OSError:
+        return None
+    return [int(value) for value in fields[1 : STEAL_FIELD + 2]]
 
 
 def _ram_problem(run_bytes: int) -> str | None:
@@ -194,16 +223,21 @@ def _ram_problem(run_bytes: int) -> str | None:
     return None
 
 
-def _scaling(rates: dict[tuple[str, int], list[float]], where: str, cores: int) -> dict:
-    """The rounds' rates of one output folder -> medians and speedups (end_to_end)."""
-    one, every = rates[where, 1], rates[where, cores]
-    ratios = [b / a for a, b in zip(one, every, strict=True)]
-    return {
-        "one_worker": {"frames_per_second": statistics.median(one), "rounds": one},
-        "all_cores": {"frames_per_second": statistics.median(every), "rounds": every},
-        "all_cores_speedup": statistics.median(ratios),
-        "all_cores_speedup_rounds": ratios,
-    }
+def _scaling(runs: dict[tuple[str, int], list[TimedRun]], where: str, cores: int) -> dict:
+    """The rounds' runs of one output folder -> medians and speedups (end_to_end)."""
+    sides = {}
+    for name, workers in (("one_worker", 1), ("all_cores", cores)):
+        rates = [run.frames_per_second for run in runs[where, workers]]
+        stolen = [run.stolen_cores for run in runs[where, workers] if run.stolen_cores is not None]
+        sides[name] = {
+            "frames_per_second": statistics.median(rates),
+            "rounds": rates,
+            "stolen_cores": statistics.median(stolen) if stolen else None,
+        }
+    ratios = [b / a for a, b in zip(sides["one_worker"]["rounds"], sides["all_cores"]["rounds"],
+                                    strict=True)]  # fmt: skip
+    return {**sides, "all_cores_speedup": statistics.median(ratios),
+            "all_cores_speedup_rounds": ratios}  # fmt: skip
 
 
 def input_bytes(refs: list[FrameRef]) -> int:
@@ -415,8 +449,14 @@ def print_table(report: dict) -> None:
                 f"  {'1 worker' + label:<24}{scaling['one_worker']['frames_per_second']:>9.1f} "
                 "frames/s"
             )
-            print(f"  {'all cores' + label:<24}{scaling['all_cores']['frames_per_second']:>9.1f} "
-                  f"frames/s ({scaling['all_cores_speedup']:.2f}x; rounds {rounds})")  # fmt: skip
+            print(
+                f"  {'all cores' + label:<24}{scaling['all_cores']['frames_per_second']:>9.1f} "
+                f"frames/s ({scaling['all_cores_speedup']:.2f}x; rounds {rounds})"
+            )
+            stolen = [scaling[side]["stolen_cores"] for side in ("one_worker", "all_cores")]
+            if None not in stolen:
+                print(f"  {'  taken by the host':<24}{stolen[0]:>9.2f} / {stolen[1]:.2f} cores "
+                      "(steal, 1 worker / all cores)")  # fmt: skip
         machine_rounds = ", ".join(f"{r:.2f}x" for r in result["machine_all_cores_speedup_rounds"])
         print(f"  the machine, pure CPU   {result['machine_all_cores_speedup']:>9.2f}x "
               f"(rounds {machine_rounds})")  # fmt: skip
