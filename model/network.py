@@ -405,7 +405,7 @@ class StereoObjectMatchingNet(nn.Module):
             source = torch.cat([source, geometry.to(source)], dim=1)
         logits, deltas = self.rpn(source)
         grids = crop_anchor_grids(batch["P2"], batch["P3"], height, width, self.pipeline_config)
-        proposals, scores = propose(logits, deltas, grids, self.config, self.training)
+        proposals, scores = propose(logits, deltas, grids, self.config, training=self.training)
         outputs.update(rpn_logits=logits, rpn_deltas=deltas, proposals=proposals,
                        proposal_scores=scores)  # fmt: skip
         if self.header is None:

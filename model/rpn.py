@@ -194,11 +194,14 @@ def propose(
     deltas: torch.Tensor,
     grids: list[CropAnchorGrid] | list[AnchorGrid],
     config: NetworkConfig,
-    training: bool = True,
+    *,
+    training: bool,
 ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
     """logits (B, T, D, Hs, Ws), deltas (B, T, D, Hs, Ws, 6) -> per image proposals (K, 6)
     float32 padded (u, v, d) px boxes of the crop and their logits (K,), best first (float32 also
-    under autocast: bfloat16 would round u to 8 px)."""
+    under autocast: bfloat16 would round u to 8 px). `training` picks the proposal counts
+    (NetworkConfig.proposal_counts) and has no default: prediction that forgot it would have
+    kept the training step's."""
     logits, deltas = logits.float(), deltas.float()
     pre_nms, kept_count = config.proposal_counts(training)
     boxes_out, scores_out = [], []

@@ -161,7 +161,7 @@ def step_data_work(shard_files: list[Path]) -> dict:
         times, kept = [], 0
         for _ in range(STEP_REPEATS):
             start = time.perf_counter()
-            boxes, _ = propose(logits, deltas, [grid], network)
+            boxes, _ = propose(logits, deltas, [grid], network, training=True)
             times.append(time.perf_counter() - start)
             kept = len(boxes[0])
         proposals[str(count)] = {"ms": _median_ms(times), "kept": kept}
