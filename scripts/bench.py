@@ -15,6 +15,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import shutil
 import statistics
 import subprocess
@@ -213,14 +214,29 @@ def _cpu_times() -> list[int] | None:
 
 
 def _ram_problem(run_bytes: int) -> str | None:
-    """Why a run's shards cannot be written to RAM_FOLDER here (missing, or too small for
-    RAM_HEADROOM times a run's bytes, as a container's 64 MB /dev/shm is), or None."""
+    """Why a run's shards cannot be written to RAM_FOLDER here (missing, or with less than
+    RAM_HEADROOM times a run's bytes free in it, as a container's 64 MB /dev/shm, or in memory),
+    or None."""
     if not RAM_FOLDER.is_dir():
         return f"no {RAM_FOLDER}"
+    needed = RAM_HEADROOM * run_bytes
     free = shutil.disk_usage(RAM_FOLDER).free
-    if free < RAM_HEADROOM * run_bytes:
+    if free < needed:
         return f"{RAM_FOLDER} has {free / 1e9:.2f} GB free, a run writes {run_bytes / 1e9:.2f} GB"
+    memory = _available_memory()
+    if memory is not None and memory < needed:
+        return f"{memory / 1e9:.2f} GB of memory available, a run writes {run_bytes / 1e9:.2f} GB"
     return None
+
+
+def _available_memory() -> int | None:
+    """Bytes of memory available to new work (/proc/meminfo MemAvailable), None where unknown."""
+    try:
+        meminfo = Path("/proc/meminfo").read_text()
+    except OSError:
+        return None
+    found = re.search(r"^MemAvailable:\s+(\d+) kB", meminfo, re.MULTILINE)
+    return int(found[1]) * 1024 if found else None
 
 
 def _scaling(runs: dict[tuple[str, int], list[TimedRun]], where: str, cores: int) -> dict:
