@@ -164,6 +164,7 @@ def end_to_end(data: Path, cores: int, pool: ProcessPoolExecutor) -> dict:
             machine_ratios.append(_machine_round(cores, pool))
     result = {
         **_scaling(runs, "disk", cores),
+        "disk_filesystem": _filesystem(Path(tempfile.gettempdir())),
         "machine_all_cores_speedup": statistics.median(machine_ratios),
         "machine_all_cores_speedup_rounds": machine_ratios,
         "output_in_ram": _scaling(runs, "ram", cores) if "ram" in folders else
@@ -227,6 +228,19 @@ def _ram_problem(run_bytes: int) -> str | None:
     if memory is not None and memory < needed:
         return f"{memory / 1e9:.2f} GB of memory available, a run writes {run_bytes / 1e9:.2f} GB"
     return None
+
+
+def _filesystem(path: Path) -> str | None:
+    """The type of the filesystem holding `path` (/proc/mounts: "ext4", "tmpfs"), None where
+    unknown. The "disk" runs write under the temporary folder (TMPDIR), which some systems keep
+    in RAM: the report says which it was."""
+    try:
+        mounts = [line.split() for line in Path("/proc/mounts").read_text().splitlines()]
+    except OSError:
+        return None
+    resolved = path.resolve()
+    holding = [(Path(m[1]), m[2]) for m in mounts if resolved.is_relative_to(Path(m[1]))]
+    return max(holding, key=lambda m: len(m[0].parts))[1] if holding else None
 
 
 def _available_memory() -> int | None:
@@ -449,10 +463,9 @@ def print_table(report: dict) -> None:
         for stage, value in result["stages_ms_per_frame"].items():
             unit = "B" if stage.endswith("bytes_per_frame") else "ms"
             print(f"  {stage:<24}{value:>12.1f} {unit}")
-        print(
-            f"  end to end, {result['one_worker']['frames']} frames, medians of "
-            f"{SCALING_ROUNDS} alternating rounds:"
-        )
+        print(f"  end to end, {result['one_worker']['frames']} frames, medians of "
+              f"{SCALING_ROUNDS} alternating rounds; shards to {tempfile.gettempdir()} "
+              f"({result['disk_filesystem']}) and to RAM:")  # fmt: skip
         print(f"  1 worker, first run     {result['one_worker']['cold_frames_per_second']:>9.1f} "
               "frames/s")  # fmt: skip
         ram = result["output_in_ram"]
