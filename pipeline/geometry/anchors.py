@@ -639,33 +639,30 @@ def _bound_reaches(
     min_extent (broadcast to (ntk, nj, ni)) -> (ntk, nj, ni) bool, I' / (max(A', I') + B - I') >=
     min_iou (> 0 for min_iou = 0); False where A' is NaN (invalid anchors).
 
-    Tested as I' (1 + min_iou) >= min_iou (max(A', I') + B), in place, in float32 with the slack
-    of _BOUND_SLACK so that rounding never drops an anchor; it is at most I' / B, so it keeps no
-    anchor that the factors ruled out. A bound only: float32 halves the block's memory traffic.
-    IoU > 0 (min_iou = 0) stays float64, where a product of small overlaps must not underflow.
+    Tested by _bound_holds in float32, whose slack keeps rounding from dropping an anchor; it is
+    at most I' / B, so it keeps no anchor that the factors ruled out. A bound only: float32
+    halves the block's memory traffic. IoU > 0 (min_iou = 0) stays float64, where a product of
+    small overlaps must not underflow.
     """
     block = np.float32 if min_iou > 0 else np.float64
     inter = inter_ud.astype(block) * inter_v.astype(block)
     volume = area_ud.astype(block) * min_extent.astype(block)
-    with np.errstate(invalid="ignore"):
-        if min_iou <= 0:
-            return (inter > 0) & ~np.isnan(volume)
-        np.maximum(volume, inter, out=volume)
-        volume += block(box_volume)
-        volume *= block(min_iou * (1 - _BOUND_SLACK))
-        inter *= block(1 + min_iou)
-        return inter >= volume
+    if min_iou <= 0:
+        return (inter > 0) & ~np.isnan(volume)
+    return _bound_holds(inter, volume, box_volume, min_iou)
 
 
 def _bound_holds(
     inter: np.ndarray, volume: np.ndarray, box_volume: float, min_iou: float
 ) -> np.ndarray:
-    """I' and A' (...) float64 -> (...) bool, I' / (max(A', I') + B - I') >= min_iou, in float64
-    with the relative slack of _BOUND_SLACK: it holds wherever the exact bound does, so no anchor
-    reaching min_iou is dropped; NaN (invalid anchors) gives False."""
+    """I' and A' (...) float32 or float64 -> (...) bool, I' / (max(A', I') + B - I') >= min_iou,
+    tested as I' (1 + min_iou) >= min_iou (max(A', I') + B) in their dtype (the scalars cast to
+    it) with the relative slack of _BOUND_SLACK: it holds wherever the exact bound does, so no
+    anchor reaching min_iou is dropped; NaN (invalid anchors) gives False."""
+    scalar = inter.dtype.type
     with np.errstate(invalid="ignore"):
-        reach = np.maximum(volume, inter) + box_volume
-        return inter * (1 + min_iou) >= min_iou * (1 - _BOUND_SLACK) * reach
+        reach = np.maximum(volume, inter) + scalar(box_volume)
+        return inter * scalar(1 + min_iou) >= scalar(min_iou * (1 - _BOUND_SLACK)) * reach
 
 
 def _is_sorted(values: np.ndarray) -> bool:

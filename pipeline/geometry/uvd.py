@@ -123,11 +123,7 @@ def pairwise_iou(boxes1: np.ndarray, boxes2: np.ndarray) -> np.ndarray:
     intersection = _volume(xp.clip(high - low, 0, None))
     volume1 = _volume(boxes1[:, 3:] - boxes1[:, :3])
     volume2 = _volume(boxes2[:, 3:] - boxes2[:, :3])
-    union = volume1[:, None] + volume2[None, :] - intersection
-    positive = union > 0
-    # Dividing by 1 where the union is empty keeps torch's gradients finite.
-    ratio = intersection / xp.where(positive, union, 1.0)
-    return xp.where(positive, ratio, xp.where(xp.isnan(union), union, 0.0))
+    return _iou_of(intersection, volume1[:, None] + volume2[None, :] - intersection, xp)
 
 
 def column_iou(columns: tuple[np.ndarray, ...], box: np.ndarray) -> np.ndarray:
@@ -139,11 +135,16 @@ def column_iou(columns: tuple[np.ndarray, ...], box: np.ndarray) -> np.ndarray:
                        0, None) for a in range(3)]  # fmt: skip
     intersection = overlap[0] * overlap[1] * overlap[2]
     volume = (columns[3] - columns[0]) * (columns[4] - columns[1]) * (columns[5] - columns[2])
-    extent = box[3:] - box[:3]
-    union = volume + _volume(extent) - intersection
+    return _iou_of(intersection, volume + _volume(box[3:] - box[:3]) - intersection, np)
+
+
+def _iou_of(intersection: np.ndarray, union: np.ndarray, xp: ModuleType) -> np.ndarray:
+    """intersection and union volumes (...) px^3 -> (...) their ratio, the IoU: 0 where the union
+    is empty, NaN where it is NaN (a NaN box)."""
     positive = union > 0
-    ratio = intersection / np.where(positive, union, 1.0)
-    return np.where(positive, ratio, np.where(np.isnan(union), union, 0.0))
+    # Dividing by 1 where the union is empty keeps torch's gradients finite.
+    ratio = intersection / xp.where(positive, union, 1.0)
+    return xp.where(positive, ratio, xp.where(xp.isnan(union), union, 0.0))
 
 
 def _volume(extents: np.ndarray) -> np.ndarray:
