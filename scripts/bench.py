@@ -410,11 +410,11 @@ def main() -> None:
         generate_synthetic_kitti(synthetic, num_frames=args.synthetic_frames, progress=False)
         cores = os.cpu_count() or 1
         report: dict = {"machine": machine(), "sets": {}}
+        long_frames = dict(zip(SCALING_FRAMES, args.scaling_frames, strict=True))
         with ProcessPoolExecutor(max_workers=cores) as spinners:
             list(spinners.map(_spin, [1] * cores))  # start the workers outside the timing
             for name, data in (("real", real), ("synthetic", synthetic)):
-                frames = dict(zip(SCALING_FRAMES, args.scaling_frames, strict=True))[name]
-                long = repeat_frames(data, work / f"{name}_long", frames)
+                long = repeat_frames(data, work / f"{name}_long", long_frames[name])
                 result = end_to_end(long, cores, spinners)
                 report["sets"][name] = {
                     "stages_ms_per_frame": stage_times(data, PipelineConfig()),
