@@ -42,11 +42,11 @@ from pipeline.config import PipelineConfig
 from pipeline.io.kitti import FrameRef
 from pipeline.io.manifest import (
     SUCCESS_NAME,
+    ManifestWriter,
     RunLock,
     read_manifest,
     remove_temporaries,
     write_errors,
-    write_manifest,
     write_quarantine,
 )
 from pipeline.io.shards import OutputError, finish_file, load_arrow_conversion, output_problem
@@ -356,10 +356,12 @@ def _run(
         else:
             executor = _serial
 
+        manifest = ManifestWriter(shards_dir, config_hash)
+
         def record(outcome: ShardOutcome) -> None:
             """The manifest rewritten with the outcome's shard, once that shard is durable."""
             entries[outcome.entry.path] = outcome.entry
-            write_manifest(shards_dir, entries.values(), config_hash)
+            manifest.write(entries.values())
 
         with (
             tqdm(total=len(refs), unit="frame", disable=not show, desc="stages") as bar,

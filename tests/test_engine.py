@@ -18,10 +18,17 @@ from pipeline.io.digests import file_digest
 from pipeline.io.kitti import discover_frames
 from pipeline.io.manifest import (
     MANIFEST_NAME,
+    MANIFEST_VERSION,
     QUARANTINE_NAME,
+    SELECTION_NAME,
     SUCCESS_NAME,
+    ErrorRecord,
+    ManifestWriter,
+    QuarantineRecord,
     RunLock,
+    ShardEntry,
     inputs_hash,
+    read_manifest,
 )
 from pipeline.runner import plan_shards
 from pipeline.testdata import make_stereo_dataset
@@ -67,6 +74,53 @@ def test_one_worker_two_workers_and_ray_give_identical_bytes(
     ray_out = tmp_path / "ray"
     _run(dataset, ray_out, executor="ray", workers=2)
     assert _outputs(ray_out) == clean_run
+
+
+def _entry(index: int, **fields) -> ShardEntry:
+    frames = tuple(f"training/{index:03d}{k}" for k in range(3))
+    values = dict(
+        path=f"training/training-{index:05d}.parquet",
+        split="training",
+        index=index,
+        frames=frames,
+        rows=3,
+        objects=index,
+        bytes=1000 + index,
+        xxh3_128=f"{index:032x}",
+        config_hash="c" * 64,
+        inputs_hash="i" * 32,
+        quarantined=(),
+    )
+    return ShardEntry(**{**values, **fields})
+
+
+def test_manifest_is_a_line_a_shard_and_reads_back(tmp_path: Path) -> None:
+    """ManifestWriter's text is the JSON of the configuration hash, the selection and every
+    entry, sorted by path, one line a shard; read_manifest gives the entries back."""
+    selection = {
+        "lists": {"train": "eigen_train.txt"},
+        "missing": [{"split": "train", "frame": "x\ny"}],
+    }
+    (tmp_path / SELECTION_NAME).write_text(json.dumps(selection))
+    bad = QuarantineRecord("001", "training", "training/001", "label_2/001.txt", 'a "quoted"\nline')
+    bug = ErrorRecord("002", "training", "training/002", "stages.uvd_boxes", "E: x", "Traceback\n")
+    entries = [_entry(2, errors=(bug,)), _entry(0), _entry(1, quarantined=(bad,))]
+    writer = ManifestWriter(tmp_path, "h" * 64)
+    writer.write([])
+    assert json.loads((tmp_path / MANIFEST_NAME).read_text())["shards"] == []
+    writer.write(entries)
+    text = (tmp_path / MANIFEST_NAME).read_text()
+    ordered = [json.loads(json.dumps(e.to_json())) for e in sorted(entries, key=lambda e: e.path)]
+    assert json.loads(text) == {
+        "config_hash": "h" * 64,
+        "manifest_version": MANIFEST_VERSION,
+        "selection": selection,
+        "shards": ordered,
+    }
+    shard_lines = [json.loads(line.rstrip(",")) for line in text.splitlines() if "xxh3_128" in line]
+    assert shard_lines == ordered
+    assert "errors" not in shard_lines[0] and "errors" in shard_lines[2]
+    assert read_manifest(tmp_path) == {e.path: e for e in entries}
 
 
 def test_rerun_skips_current_and_rebuilds_damaged_shards(dataset: Path, tmp_path: Path) -> None:

@@ -28,7 +28,7 @@ from pathlib import Path
 import pytest
 
 import stages.object_points
-from pipeline import cli, engine
+from pipeline import cli
 from pipeline.config import PipelineConfig, ShardConfig
 from pipeline.engine import OutputFolderError, RunOptions, run_pipeline
 from pipeline.io import shards
@@ -38,6 +38,7 @@ from pipeline.io.manifest import (
     MANIFEST_NAME,
     QUARANTINE_NAME,
     SUCCESS_NAME,
+    ManifestWriter,
     ShardEntry,
 )
 from pipeline.io.shards import OutputError
@@ -258,20 +259,20 @@ def test_a_shard_is_listed_only_once_fsynced_and_in_place(
         real_fsync(fd)
         synced.append(name)
 
-    real_write_manifest = engine.write_manifest
+    real_write = ManifestWriter.write
     listed: list[str] = []
 
-    def write_manifest(shards_dir: Path, entries, config_hash: str) -> None:
+    def write(self: ManifestWriter, entries) -> None:
         entries: list[ShardEntry] = list(entries)
         for entry in entries:
-            final = shards_dir / entry.path
+            final = self.path.parent / entry.path
             assert final.read_bytes() == clean_run[f"shards/{entry.path}"], entry.path
             assert any(name.startswith(f".{final.name}.tmp-") for name in synced), entry.path
         listed.extend(e.path for e in entries)
-        real_write_manifest(shards_dir, entries, config_hash)
+        real_write(self, entries)
 
     monkeypatch.setattr(shards.os, "fsync", fsync)
-    monkeypatch.setattr(engine, "write_manifest", write_manifest)
+    monkeypatch.setattr(ManifestWriter, "write", write)
     out = tmp_path / "out"
     summary = run_pipeline(discover_frames(dataset), out, CONFIG, RunOptions(workers=workers))
     assert summary.shards_built == FRAMES and len(set(listed)) == FRAMES

@@ -2,7 +2,8 @@
 
 - OUT/shards/_manifest.json: every shard's frames, rows, bytes, content digest, and the hashes of
   the configuration and of the input files that made it. Rewritten atomically after each shard, in
-  sorted order and without timestamps, so the same inputs always give the same manifest.
+  sorted order and without timestamps, so the same inputs always give the same manifest; one line
+  a shard (ManifestWriter).
 - OUT/quarantine.jsonl: one JSON line a refused frame (frame id, source, file at fault, reason):
   bad data, an InputError.
 - OUT/errors.jsonl: one JSON line a frame on which a stage failed with any other exception (a bug,
@@ -22,6 +23,7 @@ import json
 import os
 from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import IO, Any
 
@@ -95,6 +97,12 @@ class ShardEntry:
             del data["errors"]
         return data
 
+    @cached_property
+    def manifest_line(self) -> str:
+        """to_json as one line of JSON, keys sorted: rendered once, however often the manifest
+        that lists the entry is rewritten."""
+        return json.dumps(self.to_json(), sort_keys=True)
+
 
 def inputs_hash(frames: Iterable[FrameRef], known: Mapping[Path, str] | None = None) -> str:
     """xxh3_128 hex over the relative names and contents of every input file of these frames.
@@ -130,15 +138,32 @@ def read_manifest(shards_dir: Path) -> dict[str, ShardEntry]:
         return {}
 
 
-def write_manifest(shards_dir: Path, entries: Iterable[ShardEntry], config_hash: str) -> None:
-    """Atomically write the manifest, shards sorted by path."""
-    shards = sorted((e.to_json() for e in entries), key=lambda e: e["path"])
-    payload = {"manifest_version": MANIFEST_VERSION, "config_hash": config_hash, "shards": shards}
-    selection = shards_dir / SELECTION_NAME
-    if selection.is_file():
-        payload["selection"] = json.loads(selection.read_text())
-    text = json.dumps(payload, indent=1, sort_keys=True) + "\n"
-    atomic_write_bytes(shards_dir / MANIFEST_NAME, text.encode())
+class ManifestWriter:
+    """Writes OUT/shards/_manifest.json for one run: a JSON object, a line a key and a line a
+    shard, the shards sorted by path.
+
+    A run rewrites it after every shard, so a rewrite joins lines rendered once (the run's
+    configuration hash and selection here, each entry's ShardEntry.manifest_line) rather than
+    encoding every entry again: json.dumps with indent of all entries took 52 ms a rewrite at
+    700 shards (Eigen's training set), a cost growing with the square of a build's shards.
+    """
+
+    def __init__(self, shards_dir: Path, config_hash: str) -> None:
+        self.path = shards_dir / MANIFEST_NAME
+        head: dict[str, Any] = {"manifest_version": MANIFEST_VERSION, "config_hash": config_hash}
+        selection = shards_dir / SELECTION_NAME
+        if selection.is_file():  # written by the command line before the run
+            head["selection"] = json.loads(selection.read_text())
+        self._head = [
+            f" {json.dumps(key)}: {json.dumps(head[key], sort_keys=True)}," for key in sorted(head)
+        ]
+
+    def write(self, entries: Iterable[ShardEntry]) -> None:
+        """Atomically replace the manifest with one listing `entries`."""
+        lines = [e.manifest_line for e in sorted(entries, key=lambda e: e.path)]
+        shards = ' "shards": []' if not lines else ' "shards": [\n  ' + ",\n  ".join(lines) + "\n ]"
+        text = "\n".join(["{", *self._head, shards, "}"]) + "\n"
+        atomic_write_bytes(self.path, text.encode())
 
 
 def write_quarantine(out_dir: Path, records: Iterable[QuarantineRecord]) -> None:
