@@ -1,4 +1,4 @@
-"""stages.occupancy (occupancy RoIs from sparse disparity) and boxes3d.points_in_boxes vs open3d."""
+"""stages.occupancy (occupancy RoIs from sparse disparity); points_in_boxes against matplotlib."""
 
 from __future__ import annotations
 
@@ -6,9 +6,10 @@ import math
 
 import numpy as np
 import pytest
+from matplotlib.path import Path
 
 from pipeline.config import OccupancyConfig, PipelineConfig
-from pipeline.geometry.boxes3d import box_centers, points_in_boxes, points_per_box
+from pipeline.geometry.boxes3d import box_centers, box_corners, points_in_boxes, points_per_box
 from pipeline.io.labels import parse_labels
 from pipeline.io.png import disparity_to_png_values
 from schemas.occupancy import unpack_occupancy
@@ -125,8 +126,10 @@ def test_real_frames_counts(frame_id: str) -> None:
         assert out["objects.disparity_roi"][n].shape == (config.occupancy.resolution**2,)
 
 
-def test_points_in_boxes_agrees_with_open3d() -> None:
-    open3d = pytest.importorskip("open3d")
+def test_points_in_boxes_agrees_with_a_footprint_polygon_test() -> None:
+    """A KITTI box turns about the vertical axis only, so a point is inside it when its
+    bird's-eye (x, z) lies in the box's footprint polygon and its y within [y - h, y]: the
+    polygon test is matplotlib's (an implementation of its own), not our box-frame bounds."""
     for frame_id in REAL_FRAMES:
         frame = real_frame(frame_id)
         labels = frame.labels
@@ -135,17 +138,19 @@ def test_points_in_boxes_agrees_with_open3d() -> None:
         counts = points_per_box(rect, labels.dimensions, labels.location, labels.rotation_y)
         assert counts.tolist() == inside.sum(axis=1).tolist()  # the stage's count, the same test
         centres = box_centers(labels.dimensions, labels.location)
+        corners = box_corners(labels.dimensions, labels.location, labels.rotation_y)
         for n, kind in enumerate(labels.type):
             if kind == "DontCare":
                 continue
             h, w, length = labels.dimensions[n]
+            bottom_y = labels.location[n, 1]
+            footprint = Path(corners[n, :4][:, [0, 2]])  # the bottom face's corners, (x, z)
+            theirs = footprint.contains_points(rect[:, [0, 2]]) & (
+                (rect[:, 1] <= bottom_y) & (rect[:, 1] >= bottom_y - h)
+            )
             c, s = math.cos(labels.rotation_y[n]), math.sin(labels.rotation_y[n])
             rotation = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])  # object frame -> rect
             extent = np.array([length, h, w])  # along the object's x, y, z
-            box = open3d.geometry.OrientedBoundingBox(centres[n], rotation, extent)
-            hits = box.get_point_indices_within_bounding_box(open3d.utility.Vector3dVector(rect))
-            theirs = np.zeros(len(rect), bool)
-            theirs[np.asarray(hits, dtype=np.int64)] = True
             differ = np.flatnonzero(theirs != inside[n])
             local = (rect[differ] - centres[n]) @ rotation  # R^T (p - centre)
             to_face = np.abs(np.abs(local) - extent / 2).min(axis=1)
