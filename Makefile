@@ -9,7 +9,7 @@ EXECUTOR ?= local
 RAY_ADDRESS ?=
 ALLOW_MISSING_RIGHT ?= 0
 FILTER_BLEEDING ?= 0
-# make stages SOURCE=kitti-object|kitti-raw|sceneflow|vkitti2 [SPLIT='list ...'] (see README).
+# make stages SOURCE=kitti-object|kitti-raw|sceneflow|vkitti2 [SPLIT='list ...'] (docs/datasets.md).
 # RUN_FLAGS is expanded here, before predict/eval's SPLIT default below.
 SOURCE  ?=
 
@@ -29,7 +29,7 @@ help:
 	@echo "make anchor-sweep [DATA=kitti_root]      candidate anchor designs against recall (synthetic set without DATA)"
 	@echo "make inspect FRAME=000123                pictures of one frame from its shard row"
 	@echo "make train [SHARDS=...] [PRESET=tiny|full] [SCHEDULE=cpu] [ARGS='key=value ...']"
-	@echo "                                          train the model in stages (disparity, then joint)"
+	@echo "                                          train in stages: disparity, then the detector on it held fixed"
 	@echo "make train-paper [SCENEFLOW=...] [RAW=... SPLIT=eigen_train_list] [OBJECT=...] [PRESET=tiny|full] [ARGS=...]"
 	@echo "                                          the paper's three stages: Scene Flow, KITTI raw, KITTI object"
 	@echo "                                          (synthetic layouts without data; shards built first)"
@@ -63,7 +63,7 @@ PRESET    ?= tiny
 TRAIN_OUT ?= $(OUT)/train
 CONFIG    ?=
 SCHEDULE  ?= cpu
-# The CPU recipe's synthetic set (README, "Training the reference model"): more frames than
+# The CPU recipe's synthetic set (docs/training.md): more frames than
 # `make stages` makes, rendered at half KITTI's resolution with a 96 px disparity range.
 RECIPE_OUT    ?= $(OUT)/recipe
 RECIPE_FRAMES ?= 320
@@ -75,7 +75,7 @@ MODEL_SHARDS := $(if $(filter command line environment,$(origin SHARDS)),$(SHARD
 # The recipe's shards, built first when a target reads them.
 RECIPE_SHARDS_PREREQ := $(if $(filter $(RECIPE_OUT)/shards,$(MODEL_SHARDS)),$(RECIPE_OUT)/shards/_SUCCESS)
 train: setup $(RECIPE_SHARDS_PREREQ)
-	$(PY) -m model.schedule --schedule $(SCHEDULE) --shards $(MODEL_SHARDS) --out $(TRAIN_OUT) \
+	$(PY) -m model schedule --schedule $(SCHEDULE) --shards $(MODEL_SHARDS) --out $(TRAIN_OUT) \
 	    --preset $(PRESET) $(if $(CONFIG),--config $(CONFIG)) $(ARGS)
 
 $(RECIPE_OUT)/shards/_SUCCESS:
@@ -86,8 +86,8 @@ $(RECIPE_OUT)/shards/_SUCCESS:
 $(OUT)/shards/_SUCCESS:
 	$(MAKE) stages SPLIT=
 
-# make train-paper: the paper's schedule (model/schedule.py "paper"; README, "The three-stage
-# schedule"), each stage on its own shards, built first into PAPER_OUT/<source>/ from SCENEFLOW,
+# make train-paper: the paper's schedule (model/training/schedule.py "paper"; docs/datasets.md,
+# "The three-stage schedule"), each stage on its own shards, built first into PAPER_OUT/<source>/ from SCENEFLOW,
 # RAW (with the Eigen training list(s) SPLIT, FILE or NAME=FILE; a FILE is the train split, so
 # the overlap filter applies) and OBJECT, or from each source's synthetic layout without them.
 # The shard builds always run: `pipeline run` keeps shards whose inputs and settings are current.
@@ -104,7 +104,7 @@ PAPER_FLAGS := --synthetic-frames $(PAPER_FRAMES) $(if $(WORKERS),--workers $(WO
                $(if $(PAPER_MAX_DISPARITY),--max-disparity $(PAPER_MAX_DISPARITY)) $(PAPER_RUN_ARGS)
 train-paper: setup $(PAPER_OUT)/sceneflow/shards/_SUCCESS $(PAPER_OUT)/kitti-raw/shards/_SUCCESS \
              $(PAPER_OUT)/kitti-object/shards/_SUCCESS
-	$(PY) -m model.schedule --schedule paper --preset $(PRESET) --out $(PAPER_TRAIN_OUT) \
+	$(PY) -m model schedule --schedule paper --preset $(PRESET) --out $(PAPER_TRAIN_OUT) \
 	    --shards sceneflow=$(PAPER_OUT)/sceneflow/shards --shards raw=$(PAPER_OUT)/kitti-raw/shards \
 	    --shards object=$(PAPER_OUT)/kitti-object/shards $(if $(CONFIG),--config $(CONFIG)) $(ARGS)
 
@@ -130,11 +130,11 @@ EVAL_OUT ?= $(OUT)/eval
 # make diagnose), e.g. a post-processing step the checkpoint was trained before.
 EVAL_ARGS ?=
 predict: setup $(RECIPE_SHARDS_PREREQ)
-	$(PY) -m model.predict --ckpt $(CKPT) --shards $(MODEL_SHARDS) --split $(SPLIT) --out $(PRED_OUT)
+	$(PY) -m model predict --ckpt $(CKPT) --shards $(MODEL_SHARDS) --split $(SPLIT) --out $(PRED_OUT)
 
 # Without CKPT, evaluate the model `make train` trains (training it first if needed).
 eval: setup $(RECIPE_SHARDS_PREREQ) $(if $(filter $(TRAIN_OUT)/checkpoint.pt,$(CKPT)),$(TRAIN_OUT)/checkpoint.pt)
-	$(PY) -m model.report --ckpt $(CKPT) --shards $(MODEL_SHARDS) --split $(SPLIT) --out $(EVAL_OUT) \
+	$(PY) -m model eval --ckpt $(CKPT) --shards $(MODEL_SHARDS) --split $(SPLIT) --out $(EVAL_OUT) \
 	    $(EVAL_ARGS)
 
 # make eval-vkitti2: the paper's Virtual KITTI 2 evaluation (no fine-tuning) of CKPT, default the
@@ -145,7 +145,7 @@ VKITTI2_SPLIT ?= 15-deg-left
 VKITTI2_CKPT := $(if $(filter command line environment,$(origin CKPT)),$(CKPT),$(PAPER_TRAIN_OUT)/checkpoint.pt)
 eval-vkitti2: setup $(PAPER_OUT)/vkitti2/shards/_SUCCESS \
               $(if $(filter $(PAPER_TRAIN_OUT)/checkpoint.pt,$(VKITTI2_CKPT)),$(PAPER_TRAIN_OUT)/checkpoint.pt)
-	$(PY) -m model.report --ckpt $(VKITTI2_CKPT) --shards $(PAPER_OUT)/vkitti2/shards \
+	$(PY) -m model eval --ckpt $(VKITTI2_CKPT) --shards $(PAPER_OUT)/vkitti2/shards \
 	    --split $(VKITTI2_SPLIT) --out $(OUT)/eval_vkitti2
 
 $(PAPER_OUT)/vkitti2/shards/_SUCCESS: FORCE
@@ -159,7 +159,7 @@ DIAGNOSE_OUT ?= $(OUT)/diagnose
 # DIAGNOSE_FRAMES=N diagnoses the split's first N frames only (the whole split by default).
 DIAGNOSE_FRAMES ?=
 diagnose: setup $(RECIPE_SHARDS_PREREQ) $(if $(filter $(TRAIN_OUT)/checkpoint.pt,$(CKPT)),$(TRAIN_OUT)/checkpoint.pt)
-	$(PY) -m model.diagnose --ckpt $(CKPT) --shards $(MODEL_SHARDS) --split $(SPLIT) \
+	$(PY) -m model diagnose --ckpt $(CKPT) --shards $(MODEL_SHARDS) --split $(SPLIT) \
 	    --json $(DIAGNOSE_OUT)/diagnose.json $(if $(DIAGNOSE_FRAMES),--frames $(DIAGNOSE_FRAMES)) \
 	    $(EVAL_ARGS)
 
@@ -169,7 +169,7 @@ $(TRAIN_OUT)/checkpoint.pt:
 ABLATION_OUT ?= $(OUT)/ablation
 ABLATION_BUDGET ?=
 ablation: setup $(RECIPE_SHARDS_PREREQ)
-	$(PY) -m model.ablation --shards $(MODEL_SHARDS) --out $(ABLATION_OUT) --preset $(PRESET) \
+	$(PY) -m model ablation --shards $(MODEL_SHARDS) --out $(ABLATION_OUT) --preset $(PRESET) \
 	    $(ABLATION_BUDGET)
 
 FRAME ?= 000000

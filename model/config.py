@@ -24,7 +24,7 @@ FUSION_MODES = ("none", "2d", "occupancy")
 DETECTION_INPUTS = ("volume", "aggregated")
 LEARNING_RATE_STAGES = {"pretrain": 1e-3, "kitti": 5e-4, "finetune": 1e-4}
 RPN_LOSSES = ("focal", "sampled")
-#: What a sample's disparity target is (model.rows.uses_dense_truth): "auto" the dense ground
+#: What a sample's disparity target is (model.data.rows.uses_dense_truth): "auto" the dense ground
 #: truth for rows without LiDAR (Scene Flow, Virtual KITTI 2), the LiDAR disparity otherwise;
 #: "lidar" always the sparse LiDAR disparity_png; "dense" always disparity_dense_png.
 DISPARITY_TARGETS = ("auto", "lidar", "dense")
@@ -45,10 +45,10 @@ class NetworkConfig:
     sampling: str = "deep+select"  # one of SAMPLING_MODES (RoISelect)
     fusion: str = "occupancy"  # one of FUSION_MODES
     detect_on: str = "volume"  # one of DETECTION_INPUTS: V, or the aggregated volume
-    # The detector also reads each voxel's rect height and depth (model.voxel_geometry).
+    # The detector also reads each voxel's rect height and depth (model.network.voxel_geometry).
     voxel_geometry: bool = False
     roi_size: int = 16  # R: RoIs are sampled onto R x R x R grids
-    # The header's yaw from the RoI's metric shape by a small MLP (model.header).
+    # The header's yaw from the RoI's metric shape by a small MLP (model.network.header).
     yaw_from_roi_shape: bool = False
     rpn_channels: int = 0  # hidden width of the 3D-RPN head (0: volume_channels)
     rpn_layers: int = 1  # 3D convolutions of the head, dilations 1, 2, 4, ...
@@ -60,7 +60,7 @@ class NetworkConfig:
     test_proposals: int = 0
     nms_iou: float = 0.7  # (u, v, d) IoU of padded boxes above which NMS drops a proposal
     proposal_min_score: float = 0.0  # anchors scoring below this probability propose nothing
-    # Header RoIs in training (model.roi_sampling): proposals plus jittered ground-truth boxes,
+    # Header RoIs in training (network.roi_sampling): proposals plus jittered ground-truth boxes,
     # labelled by (u, v, d) IoU with the header targets.
     header_rois: int = 64  # RoIs sampled per image
     header_positive_fraction: float = 0.5  # at most this share of them positive
@@ -69,17 +69,17 @@ class NetworkConfig:
     roi_jitters: int = 8  # jittered copies of each ground-truth box among the candidates
     roi_jitter_centre: float = 0.15  # std of the centre shift, as a fraction of the extent
     roi_jitter_log_extent: float = 0.15  # std of the log extent change
-    # Detections (model.postprocess): header score threshold and bird's-eye-view NMS.
+    # Detections (model.prediction.postprocess): header score threshold and bird's-eye-view NMS.
     detection_min_score: float = 0.05
     detection_nms_iou: float = 0.25  # rotated BEV IoU above which the lower-scored box goes
-    # Each detection's depth from the estimated disparity in its 2D box (model.object_depth):
+    # Each detection's depth from the estimated disparity in its 2D box (prediction.object_depth):
     # the median over the central surface_inner_fraction of the box is the visible surface,
     # the centre lies surface_to_centre of the footprint's depth extent behind it.
     depth_from_disparity: bool = False
     surface_inner_fraction: float = 0.5
     surface_to_centre: float = 0.35
     # Each detection's yaw and ground position fitted to the rect points of the estimated
-    # disparity around it (model.footprint_fit).
+    # disparity around it (model.prediction.footprint_fit).
     footprint_from_disparity: bool = False
 
     def __post_init__(self) -> None:
@@ -180,19 +180,19 @@ TINY = TrainConfig(
         roi_size=8,
         pre_nms_proposals=2000,
         proposals=64,
-        # Measured on the CPU recipe (README): with 64 proposals the 3D-RPN reaches 0.61 of the
-        # val cars at IoU 0.5, with 512 of 8,000 0.80 (1,000 of 16,000: 0.90), and Car AP40 @0.5
+        # Measured on the CPU recipe (docs/results.md): with 64 proposals the 3D-RPN reaches 0.61 of
+        # the val cars at IoU 0.5, with 512 of 8,000 0.80 (1,000 of 16,000: 0.90), and Car AP40 @0.5
         # 2D / BEV / 3D goes from 69.2 / 24.7 / 21.5 to 72.1 / 25.7 / 22.3.
         test_pre_nms_proposals=8000,
         test_proposals=512,
-        # Measured on the CPU recipe (README, "Results on the synthetic set"): on the fixed
+        # Measured on the CPU recipe (docs/results.md): on the fixed
         # 8-channel volume the 3D-RPN learns where cars are only with a car-sized view (three
         # layers, dilations 1, 2, 4: 15 voxels) and each voxel's height and depth.
         rpn_channels=16,
         rpn_layers=3,
         voxel_geometry=True,
-        # Measured on the CPU recipe (README): the header does not correct proposals a level
-        # off in d; the depth the estimated disparity shows inside each box does.
+        # Measured on the CPU recipe (docs/results.md): the header does not correct proposals a
+        # level off in d; the depth the estimated disparity shows inside each box does.
         depth_from_disparity=True,
         footprint_from_disparity=True,
         yaw_from_roi_shape=True,
@@ -202,8 +202,8 @@ TINY = TrainConfig(
     batch_size=2,
     epochs=36,
     lr_stage="pretrain",
-    # Measured on the CPU recipe (README): heads from scratch learn faster at twice the rate
-    # (at 5x the 3D-RPN's loss jumped and it never learned), with focal weights balanced.
+    # Measured on the CPU recipe (docs/results.md): heads from scratch learn faster at twice the
+    # rate (at 5x the 3D-RPN's loss jumped and it never learned), with focal weights balanced.
     # Object-centred crops (object_crop_fraction 0.8) made the 3D-RPN's loss rise and its recall
     # collapse: left at 0.
     head_lr_scale=2.0,

@@ -125,10 +125,10 @@ THIRDS_OFFSETS_PX, HALVES_OFFSETS_PX = (0.0, 4 / 3, 8 / 3), (0.0, 2.0)
 
 
 def _default_templates() -> tuple[AnchorTemplate, ...]:
-    """T = 6 KITTI-mean Car templates, chosen by `python -m pipeline anchors sweep` (README,
-    "Anchor coverage"): yaw 0 and pi/2 at offset 0 (the two of earlier versions, first), pi/2 at
-    4/3 and 8/3 px, 0 at 2 px, and pi/4 at 0. Offsets fix far Cars (under one level deep in d),
-    the diagonal yaw near ones (whose d-extent the yaw shapes)."""
+    """T = 6 KITTI-mean Car templates, chosen by `python -m pipeline anchors sweep`
+    (docs/labels.md, "Anchor coverage"): yaw 0 and pi/2 at offset 0 (the two of earlier versions,
+    first), pi/2 at 4/3 and 8/3 px, 0 at 2 px, and pi/4 at 0. Offsets fix far Cars (under one level
+    deep in d), the diagonal yaw near ones (whose d-extent the yaw shapes)."""
     along_offsets, across_offsets = THIRDS_OFFSETS_PX[1:], HALVES_OFFSETS_PX[1:]
     return (
         *car_templates((YAW_ACROSS, YAW_ALONG)),

@@ -16,25 +16,23 @@ import cv2
 import numpy as np
 import pyarrow.dataset as ds
 
+from pipeline.drawing import draw_box_edges, frame_birds_eye_axes, plot_footprint
 from pipeline.geometry.boxes3d import box_corners
 from pipeline.io.labels import DONT_CARE
 from pipeline.io.png import decode_disparity_png, decode_png
 from pipeline.io.rows import calibration_from_row
+from pipeline.io.shards import list_shards
 from schemas.occupancy import unpack_occupancy
 
-#: Box edges as pairs of corner indices (pipeline.geometry.boxes3d's corner order).
-BOX_EDGES = ((0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4),
-             (0, 4), (1, 5), (2, 6), (3, 7))  # fmt: skip
 IN_VOLUME_BGR = (60, 220, 60)
 OUT_OF_VOLUME_BGR = (60, 160, 255)
 DONT_CARE_BGR = (160, 160, 160)
 POINT_RADIUS_PX = 1
-BEV_RANGE_M = 80.0
 
 
 def load_row(shards: Path, frame_id: str, split: str | None = None) -> dict[str, Any]:
     """The shard row of one frame; ValueError when it is not there or is ambiguous."""
-    dataset = ds.dataset(sorted(Path(shards).rglob("*.parquet")), format="parquet")
+    dataset = ds.dataset(list_shards(shards), format="parquet")
     condition = ds.field("frame_id") == frame_id
     if split is not None:
         condition &= ds.field("split") == split
@@ -75,17 +73,9 @@ def draw_boxes(image: np.ndarray, row: dict[str, Any]) -> np.ndarray:
             x1, y1, x2, y2 = (int(round(v)) for v in obj["bbox"])
             cv2.rectangle(out, (x1, y1), (x2, y2), DONT_CARE_BGR, 1)
             continue
-        corners = _corners(obj)
-        if corners[:, 2].min() <= 0:
-            continue
-        uv = calib.project_rect_to_uvd(corners)[:, :2]
         colour = IN_VOLUME_BGR if obj.get("in_volume") else OUT_OF_VOLUME_BGR
-        for a, b in BOX_EDGES:
-            pa, pb = tuple(np.round(uv[a]).astype(int)), tuple(np.round(uv[b]).astype(int))
-            cv2.line(out, pa, pb, colour, 1, cv2.LINE_AA)
-        label = f"{obj['type']} {obj['location'][2]:.0f}m"
-        anchor = (int(uv[:, 0].min()), max(int(uv[:, 1].min()) - 3, 10))
-        cv2.putText(out, label, anchor, cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1, cv2.LINE_AA)
+        text = f"{obj['type']} {obj['location'][2]:.0f}m"
+        draw_box_edges(out, _corners(obj), calib, colour, text)
     return out
 
 
@@ -104,17 +94,11 @@ def birds_eye(row: dict[str, Any], disparity: np.ndarray, path: Path) -> None:
     for obj in row["objects"]:
         if obj["type"] == DONT_CARE:
             continue
-        corners = _corners(obj)
-        footprint = corners[[0, 1, 2, 3, 0]]
         colour = "tab:green" if obj.get("in_volume") else "tab:orange"
-        axes.plot(footprint[:, 0], footprint[:, 2], color=colour, linewidth=1.2)
-        axes.text(corners[0, 0], corners[0, 2], obj["type"], fontsize=6, color=colour)
-    axes.set_xlim(-BEV_RANGE_M / 2, BEV_RANGE_M / 2)
-    axes.set_ylim(0, BEV_RANGE_M)
-    axes.set_aspect("equal")
-    axes.set_xlabel("rect x (m, right)")
-    axes.set_ylabel("rect z (m, forward)")
-    axes.set_title(f"{row['split']}/{row['frame_id']}: LiDAR pixels and boxes from above")
+        plot_footprint(axes, _corners(obj), colour, obj["type"])
+    frame_birds_eye_axes(
+        axes, f"{row['split']}/{row['frame_id']}: LiDAR pixels and boxes from above"
+    )
     figure.tight_layout()
     figure.savefig(path, dpi=120)
     plt.close(figure)

@@ -33,7 +33,7 @@ from pipeline.io.kitti_raw import discover_raw
 from pipeline.io.manifest import SELECTION_NAME, RunLock
 from pipeline.io.refs import DATASETS, KITTI_OBJECT, KITTI_RAW, SCENEFLOW, VKITTI2, FrameRef
 from pipeline.io.sceneflow import discover_sceneflow
-from pipeline.io.shards import atomic_write_bytes
+from pipeline.io.shards import atomic_write_bytes, list_shards
 from pipeline.io.splits import (
     DevkitFiles,
     RawSelection,
@@ -205,9 +205,7 @@ def record_selection(out: Path, source: str, data: Path, selection: RawSelection
 def source_report(out: Path, selection: RawSelection | None) -> list[str]:
     """Summary lines: what the split lists chose, and the dense ground truth in the shards."""
     lines = list(selection.summary_lines()) if selection is not None else []
-    files = sorted(
-        p for p in (out / SHARDS_FOLDER).rglob("*.parquet") if not p.name.startswith(".")
-    )
+    files = list_shards(out / SHARDS_FOLDER)
     frames = pixels = dropped = 0
     for path in files:
         table = pq.read_table(path, columns=["num_dense_pixels", "num_dense_dropped"])

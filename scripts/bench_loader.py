@@ -1,10 +1,10 @@
 """`make bench-loader`: what the training loader alone delivers, and the step's own data work.
 
-1. The loader (model.data with model.rows, model.samples and model.collate: row groups read, PNGs
+1. The loader (model.data: dataset with rows, samples and collate: row groups read, PNGs
    decoded, crops, anchor labels and header targets, collate) in one process on one core, as one
    DataLoader worker runs it, at the full preset's crops (256 x 512 px) of synthetic shards:
    samples per second per worker, with the median time of each part of a sample.
-2. The data work inside the training step (model.rpn): a crop's anchor grid
+2. The data work inside the training step (model.network.rpn): a crop's anchor grid
    (crop_anchor_grids; its box tables are built on first use, per crop calibration) and the
    proposals (top-k, anchor boxes, decoding, 3D NMS) against pre_nms_proposals, on random
    logits over the full preset's volume.
@@ -35,11 +35,11 @@ import torch  # noqa: E402
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(PROJECT_ROOT))
 
-from model import data as loader  # noqa: E402
-from model import rpn  # noqa: E402
-from model.collate import collate  # noqa: E402
 from model.config import PRESETS  # noqa: E402
-from model.rpn import crop_anchor_grids, propose  # noqa: E402
+from model.data import dataset as loader  # noqa: E402
+from model.data.collate import collate  # noqa: E402
+from model.network import rpn  # noqa: E402
+from model.network.rpn import crop_anchor_grids, propose  # noqa: E402
 from pipeline.config import PipelineConfig, ShardConfig  # noqa: E402
 from pipeline.engine import RunOptions, run_pipeline  # noqa: E402
 from pipeline.geometry.anchors import AnchorGrid  # noqa: E402

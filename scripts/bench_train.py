@@ -21,7 +21,7 @@ PROJECT_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(PROJECT_ROOT))
 
 from model.config import PRESETS, with_overrides  # noqa: E402
-from model.train import METRICS_NAME, Distributed, Trainer  # noqa: E402
+from model.training.train import METRICS_NAME, Distributed, Trainer  # noqa: E402
 from pipeline.config import PipelineConfig  # noqa: E402
 from pipeline.engine import RunOptions, run_pipeline  # noqa: E402
 from pipeline.io.kitti import discover_frames  # noqa: E402

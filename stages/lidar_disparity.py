@@ -119,7 +119,7 @@ def bleeding_mask(disparity: np.ndarray, config: LidarConfig) -> np.ndarray:
     camera cannot; such a point shows as a small disparity beside much larger ones. A point is
     flagged when the largest disparity within the window exceeds its own by more than both the
     absolute and the relative gap. True background just beside an edge is flagged too: that is
-    the filter's cost, reported by `make bench` and in the README.
+    the filter's cost, reported by `make bench` and in docs/benchmarks.md.
     """
     size = 2 * config.bleeding_window_radius_px + 1
     local_max = cv2.dilate(disparity, np.ones((size, size), np.uint8))

@@ -84,7 +84,7 @@ def test_flat_index_round_trip() -> None:
 
 
 def _crop_arithmetic(index: np.ndarray, shape: tuple, offset: tuple, size: tuple, stride: int):
-    """The crop re-indexing as the loader wrote it before AnchorIndex owned it (model/data.py)."""
+    """The crop re-indexing as the loader wrote it before AnchorIndex owned it (model/data)."""
     _, _, rows, cols = shape
     dj, di = offset[1] // stride, offset[0] // stride
     hs, ws = size[0] // stride, size[1] // stride

@@ -1,4 +1,4 @@
-"""Crops read their anchor boxes from grids shared by their calibration (model.rpn).
+"""Crops read their anchor boxes from grids shared by their calibration (model.network.rpn).
 
 A crop's boxes must be those of the crop's own AnchorGrid (the same NaN, the same float32 values),
 crops of one calibration must share a few grids, and a crop's boxes must not depend on which
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from model import rpn
+from model.network import rpn
 from pipeline.config import PipelineConfig
 from pipeline.geometry.anchors import AnchorGrid
 from pipeline.geometry.calibration import Calibration

@@ -1,4 +1,4 @@
-"""The loader (model.rows, model.samples, model.data, model.collate) on real shards of the
+"""The loader (model.data: rows, samples, dataset, collate) on real shards of the
 synthetic set: the batch contract, crops that keep the anchors' physical meaning, cut objects, the
 rank / worker / epoch split, eval mode and refused shards.
 
@@ -18,11 +18,11 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from model.collate import collate, make_loader
 from model.config import FULL, TrainConfig
-from model.data import ShardDataset, read_pipeline_config
-from model.rows import read_row_group
-from model.samples import make_sample
+from model.data.collate import collate, make_loader
+from model.data.dataset import ShardDataset, read_pipeline_config
+from model.data.rows import read_row_group
+from model.data.samples import make_sample
 from pipeline.config import PipelineConfig, ShardConfig, VolumeGridConfig
 from pipeline.engine import RunOptions, run_pipeline
 from pipeline.geometry.anchors import AnchorGrid
@@ -39,7 +39,7 @@ UNEVEN = PipelineConfig(shards=ShardConfig(frames_per_shard=3, row_group_frames=
 OTHER_GRID = PipelineConfig(shards=EVEN.shards, grid=VolumeGridConfig(max_disparity=96))
 CONFIG = dataclasses.replace(FULL, batch_size=2, num_workers=0)
 CROP_H, CROP_W = CONFIG.crop_height, CONFIG.crop_width  # 256 x 512 px
-#: model/batch.py's contract: key -> (shape with B, T, D, H, W, P, O as letters, dtype).
+#: model/data/batch.py's contract: key -> (shape with B, T, D, H, W, P, O as letters, dtype).
 CONTRACT = {
     "left": ("B3HW", torch.float32),
     "right": ("B3HW", torch.float32),

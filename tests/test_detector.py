@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 import torch
 
-from model.checkpoint import PIPELINE_CONFIG_KEY, init_weights, save_checkpoint
 from model.config import TINY
-from model.network import StereoObjectMatchingNet
-from model.postprocess import greedy_nms, select_detections
-from model.roi_sampling import NEGATIVE_ROI, jittered_boxes, sample_image_rois
-from model.rpn import propose
+from model.network.roi_sampling import NEGATIVE_ROI, jittered_boxes, sample_image_rois
+from model.network.rpn import propose
+from model.network.stereo_net import StereoObjectMatchingNet
+from model.prediction.postprocess import greedy_nms, select_detections
+from model.training.checkpoint import PIPELINE_CONFIG_KEY, init_weights, save_checkpoint
 from pipeline.config import PipelineConfig, VolumeGridConfig
 from pipeline.geometry.anchors import AnchorGrid
 from pipeline.geometry.object_code import decode_objects, encode_objects

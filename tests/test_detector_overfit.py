@@ -14,15 +14,15 @@ import numpy as np
 import pytest
 import torch
 
-from model.collate import collate
 from model.config import TINY, follow_shards
-from model.data import read_pipeline_config
-from model.losses import compute_losses
+from model.data.collate import collate
+from model.data.dataset import read_pipeline_config
+from model.data.rows import read_row_group
+from model.data.samples import make_sample
 from model.metrics.rotated_iou import iou_3d
-from model.network import StereoObjectMatchingNet
-from model.predict import Detections, result_labels
-from model.rows import read_row_group
-from model.samples import make_sample
+from model.network.stereo_net import StereoObjectMatchingNet
+from model.prediction.predict import Detections, result_labels
+from model.training.losses import compute_losses
 from pipeline.config import PipelineConfig, ShardConfig, VolumeGridConfig
 from pipeline.engine import RunOptions, run_pipeline
 from pipeline.geometry.boxes3d import bottom_centers

@@ -93,3 +93,54 @@ def test_lower_floors_never_import_the_model(folder: str) -> None:
 def test_nothing_in_pipeline_imports_the_model() -> None:
     for file, names in project_imports("pipeline").items():
         assert not any(n == "model" or n.startswith("model.") for n in names), file
+
+
+#: model's floors, in the order of the flow: each imports only itself and the floors before it
+#: (pipeline, stages and schemas below them all). data and network share a floor and never import
+#: each other.
+MODEL_GROUND = ("model.config", "model.flags", "model.metrics")
+MODEL_FLOORS = {
+    "model/metrics": MODEL_GROUND,
+    "model/data": (*MODEL_GROUND, "model.data"),
+    "model/network": (*MODEL_GROUND, "model.network"),
+    "model/training": (*MODEL_GROUND, "model.data", "model.network", "model.training"),
+    "model/prediction": (
+        *MODEL_GROUND,
+        "model.data",
+        "model.network",
+        "model.training",
+        "model.prediction",
+    ),  # fmt: skip
+    "model/evaluation": (
+        *MODEL_GROUND,
+        "model.data",
+        "model.network",
+        "model.training",
+        "model.prediction",
+        "model.evaluation",
+    ),  # fmt: skip
+}
+BELOW_THE_MODEL = ("pipeline", "stages", "schemas")
+
+
+@pytest.mark.parametrize("folder", sorted(MODEL_FLOORS))
+def test_model_floors_follow_the_flow(folder: str) -> None:
+    assert project_imports(folder), f"no modules in {folder}"
+    assert offending(folder, (*MODEL_FLOORS[folder], *BELOW_THE_MODEL)) == {}
+
+
+def test_the_model_ground_imports_no_step() -> None:
+    for name in ("config", "flags"):
+        names = imported_modules(ROOT / "model" / f"{name}.py")
+        assert not [n for n in names if n.startswith("model.") and not n.startswith(MODEL_GROUND)]
+
+
+def test_every_model_module_sits_on_a_floor() -> None:
+    loose = {p.name for p in (ROOT / "model").glob("*.py")}
+    assert loose == {"__init__.py", "__main__.py", "cli.py", "config.py", "flags.py"}
+
+
+def test_the_model_uses_no_top_floor_module_of_the_pipeline() -> None:
+    """Figures and readers take geometry and io from pipeline, never its commands (inspect)."""
+    for file, names in project_imports("model").items():
+        assert not [n for n in names if n.startswith(TOP_FLOOR)], file

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model.evaluate import main
+from model.cli import main as model_main
 from model.metrics.depth import (
     depth_metrics,
     depth_metrics_from_disparity,
@@ -383,15 +383,15 @@ def test_kitti_command_line(tmp_path: Path, capsys) -> None:
         text = "".join(f"{line} {s:.3f}\n" for line, s in zip(lines, found.score, strict=True))
         (tmp_path / "pred" / f"{frame}.txt").write_text(text)
     out = tmp_path / "ap.json"
-    args = ["kitti", "--gt", str(tmp_path / "gt"), "--pred", str(tmp_path / "pred")]
-    assert main([*args, "--json", str(out), "--classes", "Car"]) == 0
+    args = ["score", "kitti", "--gt", str(tmp_path / "gt"), "--pred", str(tmp_path / "pred")]
+    assert model_main([*args, "--json", str(out), "--classes", "Car"]) == 0
     results = json.loads(out.read_text())
     assert set(results) == {"Car", "Car@0.5"} and set(results["Car"]) == {"2d", "bev", "3d", "aos"}
     # 40 of 41 found, each adding recall 1/41: 40 thresholds -> AP40 39/40.
     assert results["Car"]["3d"]["AP40"] == pytest.approx([100 * 39 / 40] * LEVELS)
     assert "Car (IoU 0.70)" in capsys.readouterr().out
     (tmp_path / "pred" / "000000.txt").write_text("Car 0 0 0.2 1 2 3\n")
-    assert main(args) == 2
+    assert model_main(args) == 2
     assert "000000.txt:1" in capsys.readouterr().err
 
 
@@ -411,13 +411,14 @@ def test_depth_and_disparity_command_lines(tmp_path: Path, capsys) -> None:
     (tmp_path / "pred" / "000007.png").write_bytes(encode_disparity_png(pred))
     (tmp_path / "calib" / "000007.txt").write_text(format_calibration(calib))
     out = tmp_path / "d.json"
-    assert main(["disparity", "--gt", str(tmp_path / "gt"), "--pred", str(tmp_path / "pred"),
+    disparity_args = ["score", "disparity", "--gt", str(tmp_path / "gt")]
+    assert model_main([*disparity_args, "--pred", str(tmp_path / "pred"),
                  "--json", str(out)]) == 0  # fmt: skip
     assert json.loads(out.read_text())["d1_all"] == pytest.approx(50.0)
-    depth_args = ["depth", "--gt-disparity", str(tmp_path / "gt"), "--pred-disparity",
+    depth_args = ["score", "depth", "--gt-disparity", str(tmp_path / "gt"), "--pred-disparity",
                   str(tmp_path / "pred"), "--calib", str(tmp_path / "calib")]  # fmt: skip
-    assert main([*depth_args, "--json", str(out)]) == 0
+    assert model_main([*depth_args, "--json", str(out)]) == 0
     assert json.loads(out.read_text())["abs_rel"] == pytest.approx((1.0 + 0.0) / 2)
     (tmp_path / "pred" / "000007.png").unlink()
-    assert main(depth_args) == 2
+    assert model_main(depth_args) == 2
     assert "pred/000007.png" in capsys.readouterr().err

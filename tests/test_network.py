@@ -1,6 +1,6 @@
-"""model.network, model.rpn, model.roi, model.header and model.losses on hand-built batches.
+"""model.network (stereo_net, rpn, roi, header) and model.training.losses on hand-built batches.
 
-Batches follow model/batch.py: asymmetric 64 x 128 px crops of the real testing calibration
+Batches follow model/data/batch.py: asymmetric 64 x 128 px crops of the real testing calibration
 (P2/P3 cropped as A @ P), one or two Cars placed in (u, v, d) and back-projected, anchor targets
 matched here with AnchorGrid.all_boxes and pipeline.geometry.uvd (a simplified stages.rpn_targets),
 and a synthetic stereo pair whose left image is the right one shifted by the true disparity.
@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 import torch
 
-from model.batch import IGNORED, NEGATIVE, PAD_INDEX, POSITIVE
 from model.config import FULL, TINY, TrainConfig
-from model.losses import compute_losses
-from model.network import StereoObjectMatchingNet, concatenation_volume
-from model.roi import cubic_weights, roi_select, sample_volume
-from model.rpn import nms
+from model.data.batch import IGNORED, NEGATIVE, PAD_INDEX, POSITIVE
+from model.network.roi import cubic_weights, roi_select, sample_volume
+from model.network.rpn import nms
+from model.network.stereo_net import StereoObjectMatchingNet, concatenation_volume
+from model.training.losses import compute_losses
 from pipeline.config import PipelineConfig, VolumeGridConfig
 from pipeline.geometry.anchors import AnchorGrid
 from pipeline.geometry.boxes3d import box_corners
@@ -104,7 +104,7 @@ def _stereo_pair(disparity: np.ndarray, rng: np.random.Generator) -> tuple[np.nd
 def make_batch(
     pipeline: PipelineConfig, seed: int = 0, height: int = HEIGHT, width: int = WIDTH
 ) -> dict:
-    """A batch of len(CROP_OFFSETS) height x width px samples under the model/batch.py contract."""
+    """A batch of len(CROP_OFFSETS) height x width px samples as model/data/batch.py says."""
     rng = np.random.default_rng(seed)
     samples = []
     for offset, cars in zip(CROP_OFFSETS, CARS, strict=True):

@@ -1,4 +1,4 @@
-"""Object depth from the disparity inside each detection's box (model.object_depth)."""
+"""Object depth from the disparity inside each detection's box (model.prediction.object_depth)."""
 
 from __future__ import annotations
 
@@ -9,13 +9,13 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from model.config import TINY
-from model.object_depth import (
+from model.prediction.object_depth import (
     centre_disparity,
     footprint_depth_extent,
     inner_boxes,
     surface_disparity,
 )
-from model.predict import Detections, with_fitted_footprint, with_surface_depth
+from model.prediction.predict import Detections, with_fitted_footprint, with_surface_depth
 from pipeline.geometry.boxes3d import box_centers, wrap_angle
 from pipeline.geometry.calibration import Calibration
 from pipeline.io.labels import ObjectLabels
@@ -98,7 +98,7 @@ def test_surface_depth_recovers_a_car_placed_a_level_off(synthetic_shards: Path)
 def test_footprint_fit_recovers_yaw_and_centre(synthetic_shards: Path) -> None:
     """Unoccluded labelled cars of real synthetic frames, their header yaw turned by a quarter
     turn (a car from behind taken for one side on) and their centre moved 0.6 m, are put back by
-    the footprint fitted to the frame's exact dense disparity (model.footprint_fit)."""
+    the footprint fitted to the frame's exact dense disparity (model.prediction.footprint_fit)."""
     yaw_errors, centre_errors, moved_errors = [], [], []
     paths = sorted((synthetic_shards / "val").glob("*.parquet"))
     for calib, objects, disparity, n, _ in _unoccluded_cars(paths):

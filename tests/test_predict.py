@@ -2,18 +2,20 @@
 
 from __future__ import annotations
 
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
+import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 import pytest
 import torch
 
 from model.config import TINY, with_overrides
+from model.evaluation.report import evaluate_checkpoint, write_report
 from model.metrics.detections import parse_results
-from model.predict import Detections, result_labels
-from model.report import evaluate_checkpoint, write_report
-from model.train import Distributed, Trainer
+from model.prediction.predict import Detections, result_labels
+from model.training.train import Distributed, Trainer
 from pipeline.io.rows import calibration_from_row, labels_from_objects
 from tests.test_train import FAST
 
@@ -57,8 +59,53 @@ def test_eval_writes_kitti_files_and_a_report(synthetic_shards: Path, tmp_path: 
         evaluate_checkpoint(run / "checkpoint.pt", synthetic_shards, tmp_path / "x", "nosplit")
 
 
+def test_an_evaluation_reads_each_footer_and_row_group_once(
+    synthetic_shards: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Counted on pyarrow's own readers, which keep running: footers, row groups, and the
+    whole-file readers that an evaluation must not use again (tables, schemas, datasets)."""
+    torch.set_num_threads(2)
+    run = tmp_path / "run"
+    run.mkdir()
+    Trainer(with_overrides(TINY, FAST), synthetic_shards, run, Distributed()).fit(1, False)
+    calls: Counter = Counter()
+    opened = pq.ParquetFile.__init__, pq.ParquetFile.read_row_group
+
+    def open_file(self, source, *args, **kwargs):
+        self.counted_source = str(source)
+        opened[0](self, source, *args, **kwargs)
+
+    def read_row_group(self, group, *args, **kwargs):
+        calls["row group", self.counted_source, group] += 1
+        return opened[1](self, group, *args, **kwargs)
+
+    def counted(name: str, function):
+        def call(source, *args, **kwargs):
+            calls[name, str(source)] += 1
+            return function(source, *args, **kwargs)
+
+        return call
+
+    monkeypatch.setattr(pq.ParquetFile, "__init__", open_file)
+    monkeypatch.setattr(pq.ParquetFile, "read_row_group", read_row_group)
+    for name in ("read_metadata", "read_table", "read_schema", "ParquetDataset"):
+        monkeypatch.setattr(pq, name, counted(name, getattr(pq, name)))
+    monkeypatch.setattr(ds, "dataset", counted("dataset", ds.dataset))
+    evaluate_checkpoint(run / "checkpoint.pt", synthetic_shards, tmp_path / "eval")
+    files = sorted((synthetic_shards / "val").glob("*.parquet"))
+    monkeypatch.undo()
+    footers = {key: n for key, n in calls.items() if key[0] == "read_metadata"}
+    assert footers == {("read_metadata", str(path)): 1 for path in files}
+    groups = {key: n for key, n in calls.items() if key[0] == "row group"}
+    expected = {
+        ("row group", str(p), g) for p in files for g in range(pq.ParquetFile(p).num_row_groups)
+    }
+    assert set(groups) == expected and set(groups.values()) == {1}
+    assert not [key for key in calls if key[0] not in ("read_metadata", "row group")]
+
+
 def test_ablation_rows_are_distinct_but_method_9_is_method_5() -> None:
-    from model.ablation import (
+    from model.evaluation.ablation import (
         DETECTION_DEFAULTS,
         DETECTION_ROWS,
         FUSION_DEFAULTS,

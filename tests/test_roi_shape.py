@@ -1,4 +1,4 @@
-"""The header's RoI shape features (model.header.roi_shape_features) on a real KITTI calibration:
+"""The header's RoI shape features (network.header.roi_shape_features) on a real KITTI calibration:
 metric sizes of (u, v, d) boxes of real labelled cars."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from model.header import roi_camera, roi_shape_features
+from model.network.header import roi_camera, roi_shape_features
 from pipeline.geometry.boxes3d import box_corners
 from pipeline.io.calib import read_calibration
 from pipeline.io.labels import read_labels

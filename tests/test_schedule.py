@@ -1,4 +1,4 @@
-"""The paper's three-stage schedule (model.schedule "paper", `make train-paper`) end to end on
+"""The paper's three-stage schedule (training.schedule "paper", `make train-paper`) end to end on
 small synthetic shards of each layout, and the Virtual KITTI 2 depth table of `make eval`.
 
 The shards are built as `make train-paper` builds them (`python -m pipeline run --source ...`),
@@ -23,18 +23,18 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from model.checkpoint import CHECKPOINT_NAME
+from model import cli as model_cli
 from model.config import LEARNING_RATE_STAGES, load_config
-from model.report import PAPER_VKITTI2_ROWS, evaluate_checkpoint, write_report
-from model.schedule import (
+from model.evaluation.report import PAPER_VKITTI2_ROWS, evaluate_checkpoint, write_report
+from model.training.checkpoint import CHECKPOINT_NAME
+from model.training.schedule import (
     PAPER_TINY_EPOCHS,
     SCHEDULES,
-    main,
     parse_shard_sets,
     run_schedule,
     stage_folder,
 )
-from model.train import SUMMARY_NAME
+from model.training.train import SUMMARY_NAME
 from pipeline import cli
 from pipeline.io.png import decode_disparity_png
 from pipeline.synthetic.layouts import DEPTH_CM_PER_M, DEPTH_SKY, VKITTI2_VARIATION
@@ -84,7 +84,7 @@ def paper_run(built, tmp_path_factory) -> tuple[Path, str]:
         argv += ["--shards", f"{name}={built[name] / 'shards'}"]
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed):
-        assert main([*argv, *SETTINGS]) == 0
+        assert model_cli.main(["schedule", *argv, *SETTINGS]) == 0
     return run, printed.getvalue()
 
 
@@ -171,7 +171,7 @@ def test_make_train_paper_builds_the_shards_then_runs_the_schedule(tmp_path: Pat
     assert [re.search(r"--source (\S+)", line)[1] for line in runs] == [
         "sceneflow", "kitti-raw", "kitti-object"]  # fmt: skip
     assert not any("--data" in line or "--split" in line for line in runs)
-    (schedule,) = [line for line in synthetic if "-m model.schedule" in line]
+    (schedule,) = [line for line in synthetic if "-m model schedule" in line]
     assert "--schedule paper --preset tiny" in schedule
     for name, source in (
         ("sceneflow", "sceneflow"),
@@ -186,12 +186,12 @@ def test_make_train_paper_builds_the_shards_then_runs_the_schedule(tmp_path: Pat
     assert "--data /d/sf" in runs["sceneflow"] and "--data /d/obj" in runs["kitti-object"]
     assert "--data /d/raw --split train=/l/eigen_train.txt --split test=/l/test.txt" in (
         runs["kitti-raw"])  # fmt: skip
-    (schedule,) = [line for line in real if "-m model.schedule" in line]
+    (schedule,) = [line for line in real if "-m model schedule" in line]
     assert "--preset full" in schedule and schedule.endswith("epochs=1")
     vkitti2 = _dry_run("eval-vkitti2", f"OUT={out}", "CKPT=/r/checkpoint.pt", "VKITTI2=/d/vk")
     assert any("--source vkitti2" in line and "--data /d/vk --split 15-deg-left" in line
                for line in vkitti2)  # fmt: skip
-    assert any(f"-m model.report --ckpt /r/checkpoint.pt --shards {out}/paper/vkitti2/shards "
+    assert any(f"-m model eval --ckpt /r/checkpoint.pt --shards {out}/paper/vkitti2/shards "
                "--split 15-deg-left" in line for line in vkitti2)  # fmt: skip
 
 

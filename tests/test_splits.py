@@ -10,8 +10,8 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
-from model.rows import read_row_group
-from model.samples import make_sample
+from model.data.rows import read_row_group
+from model.data.samples import make_sample
 from pipeline.cli import main
 from pipeline.config import PipelineConfig
 from pipeline.io.errors import InputError

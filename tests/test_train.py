@@ -11,9 +11,9 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
-from model.collate import collate
 from model.config import TINY, with_overrides
-from model.train import METRICS_NAME, Distributed, Trainer, init_distributed, main
+from model.data.collate import collate
+from model.training.train import METRICS_NAME, Distributed, Trainer, init_distributed, main
 
 #: Small crops and no DataLoader workers keep each step to a fraction of a second on a CPU.
 FAST = ["crop_height=64", "crop_width=128", "num_workers=0", "batch_size=1", "val_frames=1"]

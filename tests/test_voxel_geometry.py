@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from model.voxel_geometry import DEPTH_SCALE_M, HEIGHT_SCALE_M, voxel_geometry
+from model.network.voxel_geometry import DEPTH_SCALE_M, HEIGHT_SCALE_M, voxel_geometry
 from pipeline.config import VolumeGridConfig
 from pipeline.io.calib import read_calibration
 from pipeline.testdata import SAMPLE_KITTI_OBJECT

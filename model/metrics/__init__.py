@@ -1,4 +1,4 @@
-"""Evaluation metrics as pure numpy functions; the command line is model.evaluate.
+"""Evaluation metrics as pure numpy functions; the command line is model.evaluation.score_files.
 
 - depth: Eigen et al.'s depth metrics, from depth or from disparity with the frame's calibration.
 - disparity: end-point error and KITTI 2015's D1 over pixels with ground truth.

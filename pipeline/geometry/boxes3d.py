@@ -26,6 +26,11 @@ from pipeline.geometry.calibration import Calibration, project
 _CORNER_X = np.array([1, 1, -1, -1, 1, 1, -1, -1], dtype=np.float64) / 2  # times l
 _CORNER_Y = np.array([0, 0, 0, 0, -1, -1, -1, -1], dtype=np.float64)  # times h
 _CORNER_Z = np.array([1, -1, -1, 1, 1, -1, -1, 1], dtype=np.float64) / 2  # times w
+#: The 12 edges of a box as pairs of corner indices, in the corner order above.
+BOX_EDGES = ((0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4),
+             (0, 4), (1, 5), (2, 6), (3, 7))  # fmt: skip
+#: The bottom face's corners, closed: a box's footprint as a polyline.
+FOOTPRINT_CORNERS = (0, 1, 2, 3, 0)
 #: Slack of the coarse float32 pre-test, m: far above float32 rounding at KITTI ranges.
 _COARSE_MARGIN_M = 0.01
 

@@ -19,6 +19,7 @@ transforms, or P2 / P3 for the grey cameras) and are stored as null.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -48,3 +49,21 @@ class Frame:
     disparity_dense_png: bytes | None = None  # dense ground truth, uint16 PNG of 256 d, 0 = invalid
     num_dense_pixels: int | None = None  # pixels of disparity_dense_png holding a value
     num_dense_dropped: int | None = None  # source values it could not hold (>= 256 px, not finite)
+
+
+class FrameIdentity(Protocol):
+    """What every layout's frame reference gives a Frame: its id, split and source."""
+
+    frame_id: str
+    split: str
+    source: str
+
+
+def frame_from_pair(
+    ref: FrameIdentity, pair: tuple[bytes, bytes | None, int, int], **fields: Any
+) -> Frame:
+    """A Frame of ref's identity and a stereo pair as pipeline.io.images.read_stereo_pair gives it
+    (left bytes, right bytes or None, width px, height px), with the layout's other fields."""
+    left, right, width, height = pair
+    return Frame(frame_id=ref.frame_id, split=ref.split, source=ref.source, left_png=left,
+                 right_png=right, width=width, height=height, **fields)  # fmt: skip

@@ -19,7 +19,7 @@ import numpy as np
 
 from pipeline.io.calib import read_calibration
 from pipeline.io.errors import InputError
-from pipeline.io.frame import Frame
+from pipeline.io.frame import Frame, frame_from_pair
 from pipeline.io.images import read_checked_png, read_stereo_pair
 from pipeline.io.kitti_raw import read_raw_frame
 from pipeline.io.labels import ObjectLabels, read_labels
@@ -93,9 +93,10 @@ def read_object_frame(
     ref: FrameRef, allow_missing_right: bool = False, decode_images: bool = False
 ) -> Frame:
     """Read and validate one KITTI object frame; InputError names the file at fault."""
-    left_png, right_png, width, height = read_stereo_pair(
+    pair = read_stereo_pair(
         ref.path("image_2", ".png"), ref.path("image_3", ".png"), allow_missing_right, decode_images
     )
+    width, height = pair[2:]
     calib = read_calibration(ref.path("calib", ".txt"))
     velodyne = read_velodyne(ref.path("velodyne", ".bin"))
     label_path = ref.path("label_2", ".txt")
@@ -104,14 +105,9 @@ def read_object_frame(
         raise InputError(label_path, "label file is missing for a training frame")
     labels = read_labels(label_path) if has_labels else ObjectLabels.empty()
     dense_png, dense_pixels = _dense_disparity(ref, width, height)
-    return Frame(
-        frame_id=ref.frame_id,
-        split=ref.split,
-        source=ref.source,
-        left_png=left_png,
-        right_png=right_png,
-        width=width,
-        height=height,
+    return frame_from_pair(
+        ref,
+        pair,
         calib=calib,
         velodyne=velodyne,
         labels=labels,

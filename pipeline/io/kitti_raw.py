@@ -26,7 +26,7 @@ import numpy as np
 
 from pipeline.geometry.calibration import Calibration
 from pipeline.io.errors import InputError, read_input_text
-from pipeline.io.frame import Frame
+from pipeline.io.frame import Frame, frame_from_pair
 from pipeline.io.images import read_stereo_pair
 from pipeline.io.labels import ObjectLabels
 from pipeline.io.refs import KITTI_RAW, FrameRef
@@ -213,9 +213,8 @@ def read_raw_frame(
 ) -> Frame:
     """Read and validate one raw frame; InputError names the file at fault."""
     left_path = ref.file("left")
-    left, right, width, height = read_stereo_pair(
-        left_path, ref.file("right"), allow_missing_right, decode_images
-    )
+    pair = read_stereo_pair(left_path, ref.file("right"), allow_missing_right, decode_images)
+    width, height = pair[2:]
     calib, size = read_raw_calibration(ref.file("cam_to_cam").parent)
     if size != (width, height):
         raise InputError(
@@ -223,14 +222,9 @@ def read_raw_frame(
             f"image is {width}x{height}, but {LEFT_SIZE_KEY} of {CAM_TO_CAM} says "
             f"{size[0]}x{size[1]}",
         )
-    return Frame(
-        frame_id=ref.frame_id,
-        split=ref.split,
-        source=ref.source,
-        left_png=left,
-        right_png=right,
-        width=width,
-        height=height,
+    return frame_from_pair(
+        ref,
+        pair,
         calib=calib,
         velodyne=read_velodyne(ref.file("velodyne")),
         labels=ObjectLabels.empty(),

@@ -34,7 +34,7 @@ from pipeline.geometry.calibration import Calibration
 from pipeline.io.camera import PAIR_ONLY_MISSING, ideal_pair, intrinsic_matrix
 from pipeline.io.dense import encode_dense_disparity
 from pipeline.io.errors import InputError
-from pipeline.io.frame import Frame
+from pipeline.io.frame import Frame, frame_from_pair
 from pipeline.io.images import read_stereo_pair
 from pipeline.io.labels import ObjectLabels
 from pipeline.io.pfm import read_pfm
@@ -149,9 +149,8 @@ def read_sceneflow_frame(
 ) -> Frame:
     """Read and validate one Scene Flow frame; InputError names the file at fault."""
     left_path, disparity_path = ref.file("left"), ref.file("disparity")
-    left, right, width, height = read_stereo_pair(
-        left_path, ref.file("right"), allow_missing_right, decode_images
-    )
+    pair = read_stereo_pair(left_path, ref.file("right"), allow_missing_right, decode_images)
+    width, height = pair[2:]
     if (width, height) != IMAGE_SIZE:
         raise InputError(
             left_path,
@@ -167,14 +166,9 @@ def read_sceneflow_frame(
         )
     dense = encode_dense_disparity(disparity)
     relative = left_path.relative_to(ref.root / ref.subset)  # under the pass folder
-    return Frame(
-        frame_id=ref.frame_id,
-        split=ref.split,
-        source=ref.source,
-        left_png=left,
-        right_png=right,
-        width=width,
-        height=height,
+    return frame_from_pair(
+        ref,
+        pair,
         calib=sceneflow_calibration(focal_length_px(relative)),
         velodyne=no_scan(),
         labels=ObjectLabels.empty(),

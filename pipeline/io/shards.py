@@ -135,12 +135,36 @@ def frame_schema(config: PipelineConfig) -> pa.Schema:
     return build_frame_schema(shard_metadata(config))
 
 
-def read_shard_metadata(path: str | Path) -> dict[str, Any]:
-    """The JSON metadata of a shard (schema version, pipeline version, config and its hash)."""
-    metadata = pq.read_schema(path).metadata or {}
+def list_shards(shards: str | Path, splits: Sequence[str] | None = None) -> list[Path]:
+    """The shard files (*.parquet) under shards, sorted: of the named split folders, or of every
+    folder below it when splits is None. Temporaries of a write in progress are left out."""
+    root = Path(shards)
+    candidates = (
+        root.rglob("*.parquet")
+        if splits is None
+        else (path for split in splits for path in (root / split).glob("*.parquet"))
+    )
+    return sorted(p for p in candidates if not p.name.startswith(TEMPORARY_PREFIX))
+
+
+def read_shard_footers(files: Sequence[Path]) -> dict[Path, pq.FileMetaData]:
+    """path -> the Parquet footer of each shard file, read once: its row groups and its key-value
+    metadata (shard_metadata_of), for readers that then open the file with it."""
+    return {Path(path): pq.read_metadata(path) for path in files}
+
+
+def shard_metadata_of(footer: pq.FileMetaData, path: str | Path) -> dict[str, Any]:
+    """The JSON metadata (schema version, pipeline version, config and its hash) in a shard's
+    footer; ValueError naming the file when it is not a shard of this pipeline."""
+    metadata = footer.metadata or {}
     if METADATA_KEY not in metadata:
         raise ValueError(f"{path}: not a shard of this pipeline (no {METADATA_KEY!r} metadata)")
     return json.loads(metadata[METADATA_KEY])
+
+
+def read_shard_metadata(path: str | Path) -> dict[str, Any]:
+    """The JSON metadata of one shard file (shard_metadata_of its footer)."""
+    return shard_metadata_of(pq.read_metadata(path), path)
 
 
 def load_arrow_conversion() -> None:

@@ -45,7 +45,7 @@ from pipeline.geometry.calibration import Calibration
 from pipeline.io.camera import PAIR_ONLY_MISSING, intrinsic_matrix
 from pipeline.io.dense import encode_dense_disparity
 from pipeline.io.errors import InputError, read_input_bytes, read_input_text
-from pipeline.io.frame import Frame
+from pipeline.io.frame import Frame, frame_from_pair
 from pipeline.io.images import read_stereo_pair
 from pipeline.io.labels import KITTI_TYPES, ObjectLabels
 from pipeline.io.png import decode_png
@@ -327,9 +327,8 @@ def read_vkitti2_frame(
     ref: FrameRef, allow_missing_right: bool = False, decode_images: bool = False
 ) -> Frame:
     """Read and validate one Virtual KITTI 2 frame; InputError names the file at fault."""
-    left, right, width, height = read_stereo_pair(
-        ref.file("left"), ref.file("right"), allow_missing_right, decode_images
-    )
+    pair = read_stereo_pair(ref.file("left"), ref.file("right"), allow_missing_right, decode_images)
+    width, height = pair[2:]
     frame = frame_number(ref.file("left"))
     tables = {kind: read_table(ref.file(kind), kind) for kind in TABLES}
     calib = vkitti2_calibration(tables["intrinsic"], tables["extrinsic"], frame)
@@ -343,14 +342,9 @@ def read_vkitti2_frame(
         )
     disparity, sky = depth_to_disparity(depth, calib.fu, calib.baseline)
     dense = encode_dense_disparity(disparity, no_ground_truth=sky)
-    return Frame(
-        frame_id=ref.frame_id,
-        split=ref.split,
-        source=ref.source,
-        left_png=left,
-        right_png=right,
-        width=width,
-        height=height,
+    return frame_from_pair(
+        ref,
+        pair,
         calib=calib,
         velodyne=no_scan(),
         labels=vkitti2_objects(tables["pose"], tables["bbox"], tables["info"], frame),

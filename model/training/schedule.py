@@ -1,15 +1,15 @@
-"""`make train` / `python -m model.schedule`: training in stages, each initialised from the last.
+"""`make train` / `python -m model schedule`: training in stages, each initialised from the last.
 
-    python -m model.schedule --shards OUT/shards --out RUN [--schedule cpu] [--preset tiny]
+    python -m model schedule --shards OUT/shards --out RUN [--schedule cpu] [--preset tiny]
                              [key=value ...]
-    python -m model.schedule --schedule paper --shards sceneflow=SF/shards
+    python -m model schedule --schedule paper --shards sceneflow=SF/shards
                              --shards raw=RAW/shards --shards object=OBJ/shards --out RUN
                              [--preset tiny|full] [key=value ...]
 
 The paper trains disparity first and detection last: with a disparity network trained from
 scratch next to the detector, RoISelect masks nearly every voxel of a far RoI early on (the
 estimate is far off), so the header learns from empty RoIs. A schedule is a list of stages; stage
-n runs `model.train` into RUN/<n>-<name>/ with the preset, the stage's settings, then the
+n runs `model.training.train` into RUN/<n>-<name>/ with the preset, the stage's settings, then the
 command line's, and `--init` from stage n - 1's checkpoint (weights only: a fresh optimizer,
 step and schedule). Each stage's summary.json names the checkpoint it started from. The last
 stage's checkpoint is copied to RUN/checkpoint.pt, which `make eval` reads.
@@ -28,13 +28,12 @@ import argparse
 import os
 import re
 import shutil
-import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from model import train
-from model.checkpoint import CHECKPOINT_NAME
+from model.training import train
+from model.training.checkpoint import CHECKPOINT_NAME
 
 #: The shard set a stage reads when it names none (a plain `--shards DIR`).
 DEFAULT_SHARDS = "default"
@@ -80,11 +79,11 @@ def _paper_schedule() -> tuple[Stage, ...]:
     )  # fmt: skip
 
 
-#: The schedules; "cpu" is the recipe `make train` runs on the synthetic set (README): the
-#: disparity network, then the detector heads on it held fixed (freeze_stereo: a step costs what
-#: the heads cost, and they learn on the features they will be tested on). "joint-only" trains
-#: everything at once, the paper's last stage alone. The "cpu" rates halve for each stage's
-#: last two epochs (measured, README: 5 + 6 epochs at one rate gave held-out EPE 1.27 px and Car
+#: The schedules; "cpu" is the recipe `make train` runs on the synthetic set (docs/training.md): the
+#: disparity network, then the detector heads on it held fixed (freeze_stereo: a step costs what the
+#: heads cost, and they learn on the features they will be tested on). "joint-only" trains
+#: everything at once, the paper's last stage alone. The "cpu" rates halve for each stage's last two
+#: epochs (measured, docs/results.md: 5 + 6 epochs at one rate gave held-out EPE 1.27 px and Car
 #: AP40 @0.5 BEV 12.5; 7 + 8 with the halving 1.17 px and 24.7, in 23.5 min of training here).
 SCHEDULES: dict[str, tuple[Stage, ...]] = {
     "cpu": (
@@ -165,8 +164,7 @@ def run_schedule(
     return final
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m model.schedule", description=__doc__)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--shards",
         required=True,
@@ -180,11 +178,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--init", help="checkpoint whose weights the first stage starts from")
     parser.add_argument("--config", help="JSON file of settings applied over the preset")
     parser.add_argument("overrides", nargs="*", help="key=value settings for every stage")
-    args = parser.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> int:
     try:
         sets = parse_shard_sets(args.shards)
     except ValueError as error:
-        parser.error(str(error))
+        raise SystemExit(f"error: --shards: {error}") from error
     final = run_schedule(
         SCHEDULES[args.schedule],
         sets,
@@ -196,7 +196,3 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     print(f"schedule {args.schedule} done: {final}")
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

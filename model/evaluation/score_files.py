@@ -1,4 +1,4 @@
-"""The evaluation command line: `python -m model.evaluate {kitti,depth,disparity} ...` (--help).
+"""The evaluation command line: `python -m model score {kitti,depth,disparity} ...` (--help).
 
 - kitti: KITTI object AP (2d, bev, 3d, aos; AP40 and AP11; easy / moderate / hard) of result files
   (label lines with a 16th field, the score) against label_2 files. The frames are the label files
@@ -16,11 +16,11 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from model.flags import EXIT_BAD_INPUT
 from model.metrics.depth import METRIC_NAMES, depth_metrics_from_disparity, mean_metrics
 from model.metrics.detections import ScoredLabels, read_results
 from model.metrics.disparity import DisparityErrorSums, read_disparity_png
@@ -37,8 +37,6 @@ from pipeline.io.calib import read_calibration
 from pipeline.io.errors import InputError
 from pipeline.io.labels import ObjectLabels, read_labels
 from pipeline.io.shards import atomic_write_bytes
-
-EXIT_BAD_INPUT = 2
 
 
 def _files(directory: Path, suffix: str, what: str) -> list[Path]:
@@ -169,13 +167,8 @@ def command_disparity(args: argparse.Namespace) -> int:
 
 
 # ----------------------------------------------------------------------------- parser
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="python -m model.evaluate",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    commands = parser.add_subparsers(dest="command", required=True)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    commands = parser.add_subparsers(dest="metric", required=True)
 
     kitti = commands.add_parser("kitti", help="KITTI object AP of result files")
     kitti.add_argument("--gt", required=True, help="label_2 folder: the frames evaluated")
@@ -198,17 +191,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     for command in (kitti, depth, disparity):
         command.add_argument("--json", help="also write the numbers to this JSON file")
-    return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def run(args: argparse.Namespace) -> int:
     try:
         return args.handler(args)
     except InputError as error:
         print(f"error: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -63,7 +63,7 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
 PIPELINE_CONFIG_KEY = "pipeline_config"
 #: The pipeline settings a network's weights are tied to: the volume grid and the anchors.
 _WEIGHT_BOUND_SECTIONS = ("grid", "anchors")
-#: State-dict prefixes of the detector (model.network), whose outputs follow the anchors.
+#: State-dict prefixes of the detector (model.network.stereo_net), whose outputs follow the anchors.
 _DETECTOR_PREFIXES = ("rpn.", "header.")
 
 

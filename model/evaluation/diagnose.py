@@ -1,6 +1,6 @@
-"""`make diagnose` / `python -m model.diagnose`: where a trained detector loses its cars.
+"""`make diagnose` / `python -m model diagnose`: where a trained detector loses its cars.
 
-    python -m model.diagnose --ckpt RUN/checkpoint.pt --shards OUT/shards [--split val]
+    python -m model diagnose --ckpt RUN/checkpoint.pt --shards OUT/shards [--split val]
                              [--out DIR] [--json FILE]
 
 Per frame of the split (full images, eval mode), against its header targets (Cars in the volume,
@@ -33,19 +33,21 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from model.checkpoint import load_checkpoint
-from model.collate import collate
-from model.config import TrainConfig, with_overrides
-from model.data import check_shards, shard_files
+from model.data.collate import collate
+from model.data.rows import read_frames
+from model.flags import add_checkpoint_flag, add_split_flags, split_shard_files
 from model.metrics.detections import ScoredLabels
 from model.metrics.kitti_ap import evaluate_kitti
 from model.metrics.rotated_iou import iou_3d
-from model.network import StereoObjectMatchingNet
-from model.predict import Detections, _padded, frame_results
-from model.rows import read_frames
-from model.samples import make_sample
+from model.prediction.predict import (
+    Detections,
+    frame_results,
+    load_trained_network,
+    whole_frame_sample,
+)
 from pipeline.geometry.boxes3d import bottom_centers, wrap_angle
 from pipeline.geometry.uvd import pairwise_iou
+from pipeline.io.shards import read_shard_footers
 
 #: Upper edges of the depth bins, m (the last bin is open).
 DEPTH_BIN_EDGES_M = (10, 20, 30, 40, 50)
@@ -108,21 +110,16 @@ def diagnose(
     max_frames: int | None = None,
 ) -> dict:
     """The module docstring's figures for the frames of shard_files, as a JSON-ready dict."""
-    payload = load_checkpoint(checkpoint)
-    config = with_overrides(TrainConfig.from_dict(payload["config"]), list(overrides))
+    footers = read_shard_footers(shard_files)
+    trained = load_trained_network(checkpoint, footers, overrides)
+    network, config, pipeline_config = trained.network, trained.config, trained.pipeline_config
     if config.network.detection != "rpn+header":
         raise ValueError(f"{checkpoint}: network.detection is {config.network.detection!r}")
-    pipeline_config = check_shards(shard_files, config)
-    network = StereoObjectMatchingNet(config.network, pipeline_config)
-    network.load_state_dict(payload["model"])
-    network.eval()
     object_type = pipeline_config.anchors.templates[0].object_type
     tally = _Tally()
-    rows = list(read_frames(shard_files))[:max_frames]
+    rows = list(read_frames(footers))[:max_frames]
     for row, truth in tqdm(rows, unit="frame", disable=not sys.stderr.isatty()):
-        sample = make_sample(row, pipeline_config, (0, 0), (_padded(row.height),
-                             _padded(row.width)), str(row.frame_id))  # fmt: skip
-        batch = collate([sample])
+        batch = collate([whole_frame_sample(row, pipeline_config)])
         calib = truth.calib
         tally.ground_truth[row.frame_id] = truth.labels
         targets = batch["objects_box"][0][batch["objects_valid"][0]]
@@ -220,26 +217,19 @@ def format_table(summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m model.diagnose", description=__doc__)
-    parser.add_argument("--ckpt", required=True)
-    parser.add_argument("--shards", required=True)
-    parser.add_argument("--split", default="val")
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_checkpoint_flag(parser)
+    add_split_flags(parser)
     parser.add_argument("--json", help="also write the figures to this JSON file")
     parser.add_argument("--frames", type=int, help="diagnose only the first N frames")
     parser.add_argument("overrides", nargs="*", help="settings as key=value")
-    args = parser.parse_args(argv)
-    files = shard_files(Path(args.shards), [args.split])
-    if not files:
-        print(f"error: no shards in {Path(args.shards) / args.split}", file=sys.stderr)
-        return 2
+
+
+def run(args: argparse.Namespace) -> int:
+    files = split_shard_files(args)
     summary = diagnose(Path(args.ckpt), files, args.overrides, args.frames)
     print(format_table(summary))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(summary, indent=2) + "\n")
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -3,7 +3,7 @@ its own pixels show.
 
 Why: the header places a car from its RoI, and a proposal one disparity level off in d (4 px, a
 quarter of a far car's disparity) moves the car by metres, which the header does not correct
-(measured, README "Results on the synthetic set"). The disparity network's estimate inside the
+(measured, docs/results.md). The disparity network's estimate inside the
 car's 2D box is a direct measure of its depth: the median over the inner part of the box
 (NetworkConfig.surface_inner_fraction of its width and height, so that road and background at
 the box's edges count little) is the depth z_s of the visible surface. The box's centre lies

@@ -1,6 +1,6 @@
 """A detection's yaw and ground position fitted to the 3D points its estimated disparity shows.
 
-Why: the header's yaw comes from the RoI's shape (model.header), which cannot tell a car seen
+Why: the header's yaw comes from the RoI's shape (network.header), which cannot tell a car seen
 from behind at an angle from one seen side on when their boxes have the same width; their
 visible surfaces can. Every pixel of the detection's 2D box with a disparity is a rect point
 (Calibration.uvd_to_rect); those within the car's height are its visible surface or what lies
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.object_depth import inner_boxes
+from model.prediction.object_depth import inner_boxes
 from pipeline.geometry.boxes3d import box_corners, clip_boxes_2d, projected_boxes_2d
 from pipeline.geometry.calibration import Calibration
 
@@ -35,8 +35,9 @@ YAW_STEPS = 36
 CENTRE_OFFSETS_M = (-1.0, -0.5, 0.0, 0.5, 1.0)
 #: Share of the car's points below / above which a face is placed (robust to stray pixels).
 FACE_QUANTILE = 0.02
-#: A pixel's disparity error counts at most this much (px): outliers cost a constant. Tuned on
-#: the recipe's training frames (README): 1 px saturates on the estimate's errors, 3-6 px alike.
+#: A pixel's disparity error counts at most this much (px): outliers cost a constant. Tuned on the
+#: recipe's training frames (docs/results.md): 1 px saturates on the estimate's errors, 3-6 px
+#: alike.
 DISPARITY_TRUNCATION_PX = 4.0
 #: A covered pixel whose disparity is nearer than the footprint's (an occluder in front)
 #: costs this share of the truncation: it neither confirms nor refutes the footprint.

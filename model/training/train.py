@@ -1,8 +1,9 @@
-"""`make train` / `python -m model.train`: train the stereo object matching network on shards.
+"""`python -m model train`: one training run of the stereo object matching network on shards (each
+stage of `make train`'s schedule, model.training.schedule, is one).
 
-    python -m model.train --shards OUT/shards --out RUN [--preset tiny|full] [--config FILE]
+    python -m model train --shards OUT/shards --out RUN [--preset tiny|full] [--config FILE]
                           [--resume] [key=value ...]
-    torchrun --nproc_per_node N -m model.train ...      (DDP: NCCL on GPUs, gloo on CPUs)
+    torchrun --nproc_per_node N -m model train ...      (DDP: NCCL on GPUs, gloo on CPUs)
 
 One step, in this order: next batch -> to device -> forward (bf16 autocast on CUDA) -> losses ->
 backward (DDP all-reduces gradients) -> optimizer step -> hooks (metrics.jsonl line, progress bar,
@@ -29,8 +30,13 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from model.batch import to_device
-from model.checkpoint import (
+from model.config import TrainConfig, follow_shards, load_config
+from model.data.batch import to_device
+from model.data.collate import make_loader
+from model.data.dataset import ShardDataset, read_pipeline_config
+from model.flags import add_shards_flag
+from model.network.stereo_net import StereoObjectMatchingNet
+from model.training.checkpoint import (
     CHECKPOINT_NAME,
     PIPELINE_CONFIG_KEY,
     init_weights,
@@ -39,15 +45,12 @@ from model.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from model.collate import make_loader
-from model.config import TrainConfig, follow_shards, load_config
-from model.data import ShardDataset, read_pipeline_config, shard_files
-from model.losses import compute_losses
-from model.network import StereoObjectMatchingNet
-from model.plots import plot_loss_curve
-from model.validate import endpoint_error
+from model.training.losses import compute_losses
+from model.training.plots import plot_loss_curve
+from model.training.validate import endpoint_error
+from pipeline.io.shards import list_shards
 
-log = logging.getLogger("model.train")
+log = logging.getLogger("model.training.train")
 METRICS_NAME = "metrics.jsonl"
 SUMMARY_NAME = "summary.json"
 TRAIN_SPLITS = ("train", "training")
@@ -111,10 +114,10 @@ class Trainer:
             if torch.cuda.is_available()
             else torch.device("cpu")
         )
-        train_files = shard_files(shards, TRAIN_SPLITS)
+        train_files = list_shards(shards, TRAIN_SPLITS)
         if not train_files:
             raise FileNotFoundError(f"no training shards under {shards}/{{train,training}}/")
-        self.val_files = shard_files(shards, VAL_SPLITS)
+        self.val_files = list_shards(shards, VAL_SPLITS)
         layout = read_pipeline_config(train_files[0])
         config = follow_shards(config, layout.grid.max_disparity, len(layout.anchors.templates))
         self.config = config
@@ -254,9 +257,8 @@ def validation_error(trainer: Trainer) -> float | None:
     return endpoint_error(trainer.network, dataset, trainer.device, trainer.config.val_frames)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m model.train", description=__doc__)
-    parser.add_argument("--shards", required=True, help="folder with train/ (and val/) shards")
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_shards_flag(parser, "folder with train/ (and val/) shards")
     parser.add_argument("--out", required=True, help="run folder: checkpoint, metrics, plots")
     parser.add_argument("--preset", default="tiny", choices=("tiny", "full"))
     parser.add_argument("--config", help="JSON file of settings applied over the preset")
@@ -267,11 +269,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--max-steps", type=int, help="stop after this many steps in all")
     parser.add_argument("overrides", nargs="*", help="settings as key=value, network.x=value")
-    return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def main(argv: Sequence[str]) -> int:
+    """One training run from `python -m model train`'s arguments: what the schedule's stages and
+    the ablation's rows call."""
+    parser = argparse.ArgumentParser(prog="python -m model train", description=__doc__)
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     config = load_config(args.config, args.preset, list(args.overrides))
     place = init_distributed()
@@ -319,7 +327,3 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _px(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.2f} px"
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,4 +1,4 @@
-"""`make ablation` / `python -m model.ablation`: the paper's ablation tables, one training a row.
+"""`make ablation` / `python -m model ablation`: the paper's ablation tables, one training a row.
 
 Every row trains the same preset with the same budget (epochs, seed, data) and differs only in
 the switches below; each is then predicted and scored on the validation split like `make eval`.
@@ -9,12 +9,12 @@ and fusion type) its methods 6-9; method 9 is method 5, trained once.
 from __future__ import annotations
 
 import argparse
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from model.report import evaluate_checkpoint, write_report
-from model.train import main as train_main
+from model.evaluation.report import evaluate_checkpoint, write_report
+from model.flags import add_shards_flag
+from model.training.train import main as train_main
 
 #: (method, switches) of the paper's Table "detection modules and RoI sampling".
 DETECTION_ROWS = (
@@ -95,19 +95,16 @@ def summary_table(scores: dict[str, dict]) -> list[str]:
     return lines
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m model.ablation", description=__doc__)
-    parser.add_argument("--shards", required=True)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_shards_flag(parser, "folder with train/ and val/ shards")
     parser.add_argument("--out", required=True)
     parser.add_argument("--preset", default="tiny")
     parser.add_argument("budget", nargs="*", help="settings shared by every row, e.g. epochs=8")
-    args = parser.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> int:
     out_dir = Path(args.out)
     for folder in ("detection", "fusion"):
         (out_dir / folder).mkdir(parents=True, exist_ok=True)
     print(run_ablation(Path(args.shards), out_dir, args.preset, list(args.budget)).read_text())
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,4 +1,4 @@
-"""The training batch: what model.data yields and what the network and losses consume.
+"""The training batch: what model.data.dataset yields and what the network and losses consume.
 
 A batch is a dict (B samples, crops of H x W px; Hs = H / s, Ws = W / s with the volume stride
 s; T templates, D disparity levels; P and O padded per-sample counts):

@@ -1,8 +1,8 @@
-"""Batches: make_sample dicts (model.samples) -> the batch of model.batch, and the DataLoader of a
-rank's ShardDataset (model.data).
+"""Batches: make_sample dicts (data.samples) -> the batch of data.batch, and the DataLoader of a
+rank's ShardDataset (model.data.dataset).
 
 - batches (collate): samples of different sizes (eval over KITTI's image sizes) are padded to the
-  largest by model.samples' padding rule (bottom and right; images and disparity 0, anchor labels
+  largest by data.samples' padding rule (bottom and right; images and disparity 0, anchor labels
   -1), their positives re-indexed into its grid; positives are padded with PAD_INDEX, objects
   with False / 0.
 - make_loader drops a training epoch's last partial batch (the same on every rank).
@@ -16,9 +16,9 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from model.batch import IGNORED, PAD_INDEX, Batch
 from model.config import TrainConfig
-from model.data import ShardDataset
+from model.data.batch import IGNORED, PAD_INDEX, Batch
+from model.data.dataset import ShardDataset
 from pipeline.geometry.anchors import AnchorIndex
 
 
@@ -54,7 +54,7 @@ def _stack_padded(arrays: list[np.ndarray], fill: Any) -> torch.Tensor:
 
 
 def collate(samples: list[dict[str, Any]]) -> Batch:
-    """make_sample dicts -> the batch of model.batch: images of different sizes padded to the
+    """make_sample dicts -> the batch of model.data.batch: images of different sizes padded to the
     largest (as _pad_sample), positives padded with PAD_INDEX, objects with False / 0."""
     if not samples:
         raise ValueError("cannot collate an empty list of samples")

@@ -7,11 +7,11 @@ import itertools
 import numpy as np
 import torch
 
-from model.batch import to_device
-from model.collate import collate
-from model.data import ShardDataset
+from model.data.batch import to_device
+from model.data.collate import collate
+from model.data.dataset import ShardDataset
 from model.metrics.disparity import disparity_metrics
-from model.network import StereoObjectMatchingNet
+from model.network.stereo_net import StereoObjectMatchingNet
 
 
 @torch.no_grad()

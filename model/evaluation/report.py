@@ -1,12 +1,12 @@
-"""`make eval` / `python -m model.report`: predict the validation split, score it, write report.md.
+"""`make eval` / `python -m model eval`: predict the validation split, score it, write report.md.
 
-    python -m model.report --ckpt RUN/checkpoint.pt --shards OUT/shards --out OUT/eval
+    python -m model eval --ckpt RUN/checkpoint.pt --shards OUT/shards --out OUT/eval
 
 The report's tables follow the paper's layout: depth (Abs Rel, Sq Rel, RMSE, with the rest of
 Eigen et al.'s metrics), disparity (EPE, D1-all) and detection (AP 2D / BEV / 3D, moderate, of
 the template class at IoU 0.7 and 0.5, AP40 and AP11). Everything is computed from the files that
-model.predict writes, with model.metrics, so the numbers can be reproduced with
-`python -m model.evaluate` on the same folders.
+model.prediction.predict writes, with model.metrics, so the numbers can be reproduced with
+`python -m model score` on the same folders.
 
 Ground truth of the depth and disparity table: each frame's LiDAR disparity (gt_disparity/), or,
 for a frame without LiDAR (an empty map: Scene Flow, Virtual KITTI 2), its dense ground truth
@@ -20,15 +20,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from model.data import shard_files
-from model.figures import write_figures
+from model.evaluation.figures import write_figures
+from model.flags import add_checkpoint_flag, add_split_flags
 from model.metrics.boundary import BAND_PX, masked_truth, outline_band
 from model.metrics.depth import (
     MAX_DEPTH_M,
@@ -39,11 +38,11 @@ from model.metrics.depth import (
 from model.metrics.detections import read_results
 from model.metrics.disparity import disparity_metrics
 from model.metrics.kitti_ap import evaluate_kitti
-from model.predict import DENSE_TRUTH_FOLDER, predict
+from model.prediction.predict import DENSE_TRUTH_FOLDER, predict, read_frames_index
 from pipeline.io.labels import read_labels
 from pipeline.io.png import decode_disparity_png
 from pipeline.io.refs import VKITTI2
-from pipeline.io.shards import read_shard_metadata
+from pipeline.io.shards import list_shards
 
 REPORT_NAME = "report.md"
 METRICS_NAME = "metrics.json"
@@ -63,7 +62,7 @@ PAPER_VKITTI2_ROWS = (
 
 def score_predictions(pred_dir: Path, calibrations: dict[str, tuple[float, float]],
                       classes: Sequence[str]) -> dict[str, Any]:  # fmt: skip
-    """Depth, disparity and KITTI AP of a model.predict output folder.
+    """Depth, disparity and KITTI AP of a model.prediction.predict output folder.
 
     calibrations: frame id -> (fu px, baseline m) of the frame's own calibration. Depth and
     disparity are scored against each frame's LiDAR disparity, or its dense truth where the
@@ -138,27 +137,6 @@ def dense_depth_scores(pred_dir: Path, calibrations: dict[str, tuple[float, floa
     if not per_frame:
         return None
     return {"frames": len(per_frame), "truth": DENSE_TRUTH, "depth": mean_metrics(per_frame)}
-
-
-def _datasets(shard_files: Sequence[Path]) -> dict[str, str]:
-    """frame id -> the layout its row was read from (the `dataset` column)."""
-    import pyarrow.dataset as ds
-
-    table = ds.dataset(list(shard_files)).to_table(columns=["frame_id", "dataset"])
-    frames, datasets = (table.column(c).to_pylist() for c in ("frame_id", "dataset"))
-    return dict(zip(frames, datasets, strict=True))
-
-
-def _calibrations(shard_files: Sequence[Path]) -> dict[str, tuple[float, float]]:
-    import pyarrow.dataset as ds
-
-    table = ds.dataset(list(shard_files)).to_table(columns=["frame_id", "fu", "baseline"])
-    return {
-        frame: (fu, baseline)
-        for frame, fu, baseline in zip(
-            *(table.column(c).to_pylist() for c in table.column_names), strict=True
-        )  # fmt: skip
-    }
 
 
 def _ap(detection: dict[str, Any], name: str, metric: str, key: str = "AP40") -> str:
@@ -265,19 +243,19 @@ def write_report(out_dir: Path, title: str, rows: dict[str, dict[str, Any]],
 def evaluate_checkpoint(checkpoint: Path, shards: Path, out_dir: Path, split: str = "val",
                         overrides: Sequence[str] = ()) -> dict[str, Any]:  # fmt: skip
     """Predict a split with a checkpoint into out_dir and score it."""
-    files = shard_files(shards, [split])
+    files = list_shards(shards, [split])
     if not files:
         raise FileNotFoundError(f"no shards in {shards / split}")
     predict(checkpoint, files, out_dir, list(overrides))
-    metadata = read_shard_metadata(files[0])
-    classes = sorted({t["object_type"] for t in metadata["config"]["anchors"]["templates"]})
-    calibrations = _calibrations(files)
+    index = read_frames_index(out_dir)  # what scoring needs of the shards, read by predict
+    classes, records = index["object_types"], index["frames"]
+    calibrations = {frame: (r["fu"], r["baseline"]) for frame, r in records.items()}
     scores = score_predictions(out_dir, calibrations, classes)
     scores["classes"] = classes
-    vkitti2_frames = [frame for frame, name in _datasets(files).items() if name == VKITTI2]
+    vkitti2_frames = [frame for frame, r in records.items() if r["dataset"] == VKITTI2]
     if vkitti2_frames:
         scores["vkitti2"] = dense_depth_scores(out_dir, calibrations, vkitti2_frames)
-    scores["figures"] = [str(p) for p in write_figures(out_dir, files)]
+    scores["figures"] = [str(p) for p in write_figures(out_dir)]
     (out_dir / METRICS_NAME).write_text(json.dumps(scores, indent=2, default=_jsonable) + "\n")
     return scores
 
@@ -288,14 +266,14 @@ def _jsonable(value: Any) -> Any:
     raise TypeError(f"cannot write {type(value)} as JSON")
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m model.report", description=__doc__)
-    parser.add_argument("--ckpt", required=True)
-    parser.add_argument("--shards", required=True)
-    parser.add_argument("--split", default="val")
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_checkpoint_flag(parser)
+    add_split_flags(parser)
     parser.add_argument("--out", required=True)
     parser.add_argument("overrides", nargs="*", help="prediction settings as key=value")
-    args = parser.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> int:
     out_dir = Path(args.out)
     scores = evaluate_checkpoint(Path(args.ckpt), Path(args.shards), out_dir, args.split,
                                  args.overrides)  # fmt: skip
@@ -304,7 +282,3 @@ def main(argv: Sequence[str] | None = None) -> int:
                         figures=figures)  # fmt: skip
     print(path.read_text())
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

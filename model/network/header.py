@@ -1,9 +1,9 @@
 """The header network: 2D-3D fusion of each RoI with the estimated disparity, then a confidence
 and the object's centre, size and yaw.
 
-Fusion (NetworkConfig.fusion), of RoISamples (model.roi):
+Fusion (NetworkConfig.fusion), of RoISamples (model.network.roi):
 - "occupancy" (fusion-by-occupancy): the 2D RoI of the estimated disparity back-projected into a
-  binary R x R x R occupancy aligned with the RoI (model.roi.occupancy) guides a SPADE-like
+  binary R x R x R occupancy aligned with the RoI (model.network.roi.occupancy) guides a SPADE-like
   normalisation: the features are instance-normalised, then scaled and shifted per voxel by a
   small 3D convolution of the guide;
 - "2d": the same fusion guided by the 2D RoI normalised to the RoI's d-range,
@@ -16,9 +16,9 @@ convolutions cannot tell a car seen from behind (1.6 m wide, 3.9 m deep) from on
 (3.9 m wide, 1.6 m deep): both show a flat surface across the RoI. The RoI's own metric shape
 does (roi_shape_features: width and height in metres, relative depth extent, bearing and depth),
 and a small MLP of it alone predicts the two yaw columns of the code. Measured on the CPU recipe
-(README): from the pooled convolutions the header learnt one constant yaw (along the road).
+(docs/results.md): from the pooled convolutions the header learnt one constant yaw (along the road).
 
-Predictions per RoI (targets in model.losses):
+Predictions per RoI (targets in model.training.losses):
 - header_logits (N,): confidence logit (binary cross-entropy);
 - header_codes (N, 8): the object's code against its RoI (pipeline.geometry.object_code: centre
   offsets over the RoI extents, log size ratios to the reference template, the first anchor
@@ -33,7 +33,7 @@ import torch
 from torch import nn
 
 from model.config import NetworkConfig
-from model.roi import RoISamples, occupancy
+from model.network.roi import RoISamples, occupancy
 from pipeline.config import PipelineConfig
 from pipeline.geometry.calibration import Calibration
 from pipeline.geometry.object_code import CODE_COLUMNS, YAW_SIN, decode_objects

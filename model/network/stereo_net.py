@@ -11,9 +11,9 @@ channels; D = max_disparity / s levels; Hs = H / s, Ws = W / s):
    each hourglass, an aggregated cost (B, 1, D, Hs, Ws) (each the previous one plus a residual, as
    in PSMNet); DisparityRegression upsamples each to (max_disparity, H, W), softmax over d and
    soft-argmin: disparity (B, H, W) px.
-4. Detection (model.rpn, model.roi, model.header) on V or on the last aggregated cost, with
+4. Detection (network.rpn, network.roi, network.header) on V or on the last aggregated cost, with
    each voxel's rect height and depth beside it where network.voxel_geometry is set
-   (model.voxel_geometry).
+   (model.network.voxel_geometry).
 
 Grid convention (pipeline.geometry.anchors, pipeline.config.VolumeGridConfig): voxel (k, j, i)
 stands for u = s*i + (s-1)/2, v = s*j + (s-1)/2, d = s*k px in the full-resolution left (crop)
@@ -34,11 +34,11 @@ import torch.nn.functional as F  # noqa: N812 - PyTorch's own spelling
 from torch import nn
 
 from model.config import NetworkConfig
-from model.header import HeaderNetwork, roi_camera
-from model.roi import roi_select
-from model.roi_sampling import sample_rois
-from model.rpn import RPNHead, crop_anchor_grids, propose
-from model.voxel_geometry import GEOMETRY_CHANNELS, voxel_geometry
+from model.network.header import HeaderNetwork, roi_camera
+from model.network.roi import roi_select
+from model.network.roi_sampling import sample_rois
+from model.network.rpn import RPNHead, crop_anchor_grids, propose
+from model.network.voxel_geometry import GEOMETRY_CHANNELS, voxel_geometry
 from pipeline.config import PipelineConfig
 
 #: Spatial stride of the feature extractor (two stride-2 stages) and so of the volume.
@@ -336,9 +336,9 @@ class StereoObjectMatchingNet(nn.Module):
         rois: list[torch.Tensor] | None = None,
         roi_disparity: torch.Tensor | None = None,
     ) -> dict[str, Any]:
-        """The batch of model/batch.py (eval needs only left, right, P2, P3) -> outputs.
+        """The batch of model/data/batch.py (eval needs only left, right, P2, P3) -> outputs.
 
-        The oracles of model.diagnose replace, in eval: rois, B (N_b, 6) padded px boxes fed
+        The oracles of evaluation.diagnose replace, in eval: rois, B (N_b, 6) padded px boxes fed
         to the header instead of the proposals; roi_disparity (B, H, W) px, the disparity
         RoISelect and the fusion read instead of the estimate. Outputs:
 
@@ -351,7 +351,7 @@ class StereoObjectMatchingNet(nn.Module):
           proposal_scores (lists of B (K_b, 6) float32 px padded boxes and (K_b,) logits,
           detached);
         - with the header: rois (list of B (N_b, 6) float32 px: the proposals; in training the
-          RoIs model.roi_sampling samples, with roi_assigned, B (N_b,) int64 rows of the valid
+          RoIs network.roi_sampling samples, with roi_assigned, B (N_b,) int64 rows of the valid
           objects or -1) and the HeaderNetwork outputs over their concatenation.
         """
         outputs = self.stereo(batch)
@@ -393,7 +393,7 @@ class StereoObjectMatchingNet(nn.Module):
     ) -> dict[str, Any]:
         """The detector on the outputs of stereo() (forward's second part, the same arguments):
         stereo's outputs with the detection outputs added (a new dict; stereo's is not changed),
-        so that one stereo pass can feed several detector passes (model.diagnose's oracles)."""
+        so that one stereo pass can feed several detector passes (evaluation.diagnose's oracles)."""
         if self.rpn is None:
             raise ValueError("network.detection is none: there is no detector to run")
         outputs = dict(stereo)

@@ -12,7 +12,7 @@
   rpn_positive_fraction positive), averaged per image and over the images. L_anc: smooth-L1
   (beta 1/9, Faster R-CNN's sigma 3) on the deltas of every positive (anchor_pos_index /
   anchor_pos_delta), summed over the 6 deltas and averaged over the batch's positives.
-- L_header, over the RoIs model.roi_sampling drew (outputs roi_assigned): binary cross-entropy of
+- L_header, over the RoIs network.roi_sampling drew (outputs roi_assigned): binary cross-entropy of
   every RoI's confidence (positive: assigned an object), plus, on positives only, smooth-L1 (beta
   1/9) between the predicted code and pipeline.geometry.object_code.encode_objects of the
   assigned object (centre offsets, log size ratios, sin and cos of the yaw) against the RoI,
@@ -28,8 +28,8 @@ from typing import Any
 import torch
 import torch.nn.functional as F  # noqa: N812 - PyTorch's own spelling
 
-from model.batch import IGNORED, NEGATIVE, PAD_INDEX, POSITIVE
 from model.config import TrainConfig
+from model.data.batch import IGNORED, NEGATIVE, PAD_INDEX, POSITIVE
 from pipeline.geometry.object_code import CODE_COLUMNS, encode_objects
 from pipeline.geometry.uvd import BOX_COLUMNS
 

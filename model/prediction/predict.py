@@ -1,46 +1,53 @@
-"""`make predict` / `python -m model.predict`: disparity maps and KITTI result files from a model.
+"""`make predict` / `python -m model predict`: disparity maps and KITTI result files from a model.
 
 For every frame of the chosen shards, in OUT:
 - disparity/<frame>.png: the estimated disparity, KITTI uint16 PNG (256 d, 0 = none);
 - data/<frame>.txt: KITTI result lines `type truncated occluded alpha x1 y1 x2 y2 h w l x y z
   rotation_y score` (truncated and occluded -1), from the header's (u, v, d) centre, size and yaw
   (where NetworkConfig.depth_from_disparity is set, the centre's d from the estimated disparity
-  inside the box: model.object_depth) decoded into rect coordinates with the frame's own P2/P3,
-  above the score threshold and after bird's-eye-view NMS (model.postprocess); where
+  inside the box: prediction.object_depth) decoded into rect coordinates with the frame's own P2/P3,
+  above the score threshold and after bird's-eye-view NMS (model.prediction.postprocess); where
   NetworkConfig.footprint_from_disparity is set, the survivors' yaw and ground position then
-  fitted to the estimated disparity (model.footprint_fit) and NMS again (location at the
+  fitted to the estimated disparity (model.prediction.footprint_fit) and NMS again (location at the
   bottom-face centre,
   2D box from the projected corners clipped to the image, alpha = rotation_y - atan2(x, z));
 - gt_label_2/<frame>.txt and gt_disparity/<frame>.png: the shards' labels and LiDAR disparity, and
   gt_dense_disparity/<frame>.png the dense ground truth where the shards hold one (synthetic
-  frames, Scene Flow, Virtual KITTI 2), so that `python -m model.evaluate` can score the run from
-  these folders alone.
+  frames, Scene Flow, Virtual KITTI 2), so that `python -m model score` can score the run from
+  these folders alone;
+- frames.json: each frame's dataset, focal length fu (px), baseline (m), P2 and P3, and the
+  object types the shards label, and left/<frame>.png the left image of the first FIGURE_FRAMES
+  frames: what scoring and figures need, so that nothing reads the shards a second time.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from model.batch import to_device
-from model.checkpoint import load_checkpoint
-from model.collate import collate
 from model.config import NetworkConfig, TrainConfig, with_overrides
-from model.data import check_shards, shard_files
-from model.footprint_fit import fit_box
-from model.network import INPUT_MULTIPLE, StereoObjectMatchingNet
-from model.object_depth import centre_disparity, inner_boxes, surface_disparity
-from model.postprocess import select_detections, selected_rows
-from model.rows import read_frames
-from model.samples import make_sample
+from model.data.batch import to_device
+from model.data.collate import collate
+from model.data.dataset import check_shards
+from model.data.rows import FrameRow, read_frames
+from model.data.samples import make_sample
+from model.flags import add_checkpoint_flag, add_split_flags, split_shard_files
+from model.network.stereo_net import INPUT_MULTIPLE, StereoObjectMatchingNet
+from model.prediction.footprint_fit import fit_box
+from model.prediction.object_depth import centre_disparity, inner_boxes, surface_disparity
+from model.prediction.postprocess import select_detections, selected_rows
+from model.training.checkpoint import load_checkpoint
+from pipeline.config import PipelineConfig
 from pipeline.geometry.boxes3d import (
     alpha_from_rotation_y,
     bottom_centers,
@@ -53,8 +60,13 @@ from pipeline.geometry.boxes3d import (
 from pipeline.geometry.calibration import Calibration
 from pipeline.io.labels import ObjectLabels
 from pipeline.io.png import MAX_STORABLE_DISPARITY, encode_disparity_png
-from pipeline.io.shards import atomic_write_bytes
+from pipeline.io.shards import atomic_write_bytes, read_shard_footers
 
+#: The run's index of frames (the module docstring) and the folder of its left images.
+FRAMES_INDEX = "frames.json"
+LEFT_FOLDER = "left"
+#: Frames whose left image is kept for the figures, the first in file order.
+FIGURE_FRAMES = 4
 #: Detections below this header score are not written (the KITTI evaluation sweeps scores itself).
 MIN_SCORE = 0.0
 #: Where the shards' dense ground-truth disparity (where a frame has one) is copied.
@@ -125,7 +137,7 @@ def with_surface_depth(
     network: NetworkConfig,
 ) -> Detections:
     """Detections and the estimated disparity (H, W) px of their frame -> the detections with
-    the centre disparity of model.object_depth wherever their 2D box (in front of the camera)
+    the centre disparity of prediction.object_depth wherever their 2D box (in front of the camera)
     shows one; the others unchanged."""
     height, width = disparity.shape
     rows, _, corners = _result_rows(detections, calib)
@@ -144,7 +156,7 @@ def with_fitted_footprint(
     detections: Detections, disparity: np.ndarray, calib: Calibration
 ) -> Detections:
     """Detections and the estimated disparity (H, W) px of their frame -> the detections with
-    the yaw and ground position of model.footprint_fit wherever their pixels show enough of
+    the yaw and ground position of prediction.footprint_fit wherever their pixels show enough of
     the car; size, height and the others unchanged. Of the two yaws of one footprint (pi
     apart) the one nearer the header's is kept, since the points cannot tell front from back."""
     rows, locations, _ = _result_rows(detections, calib)
@@ -171,7 +183,7 @@ def frame_results(
 ) -> tuple[ObjectLabels, np.ndarray]:
     """The header's detections of one frame and its estimated disparity (H, W) px -> the result
     objects and scores written for it: surface depth (network.depth_from_disparity), rect
-    objects, score threshold and BEV NMS (model.postprocess); then, with
+    objects, score threshold and BEV NMS (model.prediction.postprocess); then, with
     network.footprint_from_disparity, the survivors' footprints fitted and NMS once more (a
     fit costs tens of ms, so duplicates go first)."""
     if network.depth_from_disparity:
@@ -185,8 +197,39 @@ def frame_results(
     return select_detections(labels, scores, network)
 
 
-def _padded(size: int) -> int:
-    return -(-size // INPUT_MULTIPLE) * INPUT_MULTIPLE
+def whole_frame_sample(row: FrameRow, pipeline_config: PipelineConfig) -> dict[str, Any]:
+    """A frame's sample for prediction: the whole image, padded right and below to a multiple of
+    INPUT_MULTIPLE px (model.data.samples' padding)."""
+    size = tuple(-(-n // INPUT_MULTIPLE) * INPUT_MULTIPLE for n in (row.height, row.width))
+    return make_sample(row, pipeline_config, (0, 0), size, str(row.frame_id))
+
+
+@dataclass(frozen=True)
+class TrainedNetwork:
+    """A checkpoint's network in eval mode, with its configuration over the prediction settings
+    and the shards' pipeline configuration, checked against each other."""
+
+    network: StereoObjectMatchingNet
+    config: TrainConfig
+    pipeline_config: PipelineConfig
+
+
+def load_trained_network(
+    checkpoint: Path, footers: Mapping[Path, Any], overrides: Sequence[str]
+) -> TrainedNetwork:
+    """The network of a checkpoint, for the shards of footers (read_shard_footers)."""
+    payload = load_checkpoint(checkpoint)
+    config = with_overrides(TrainConfig.from_dict(payload["config"]), list(overrides))
+    pipeline_config = check_shards(footers, config)
+    network = StereoObjectMatchingNet(config.network, pipeline_config)
+    network.load_state_dict(payload["model"])
+    network.eval()
+    return TrainedNetwork(network, config, pipeline_config)
+
+
+def _frame_record(row: FrameRow, calib: Calibration) -> dict[str, Any]:
+    return {"dataset": row.dataset, "fu": calib.fu, "baseline": calib.baseline,
+            "P2": calib.P2.ravel().tolist(), "P3": calib.P3.ravel().tolist()}  # fmt: skip
 
 
 @torch.no_grad()
@@ -194,18 +237,19 @@ def predict(
     checkpoint: Path, shard_files: Sequence[Path], out_dir: Path, overrides: list[str]
 ) -> int:
     """Write the module docstring's files for every frame; returns the number of frames."""
-    payload = load_checkpoint(checkpoint)
-    config = with_overrides(TrainConfig.from_dict(payload["config"]), overrides)
-    pipeline_config = check_shards(shard_files, config)
-    network = StereoObjectMatchingNet(config.network, pipeline_config)
-    network.load_state_dict(payload["model"])
-    network.eval()
+    footers = read_shard_footers(shard_files)  # each footer read once
+    trained = load_trained_network(checkpoint, footers, overrides)
+    network, config, pipeline_config = trained.network, trained.config, trained.pipeline_config
+    object_types = sorted({t.object_type for t in pipeline_config.anchors.templates})
     object_type = pipeline_config.anchors.templates[0].object_type
     frames = 0
-    rows = list(read_frames(shard_files))  # each row group read once
+    records: dict[str, dict[str, Any]] = {}
+    rows = list(read_frames(footers))  # each row group read once
     for row, truth in tqdm(rows, unit="frame", disable=not sys.stderr.isatty()):
-        size = (_padded(row.height), _padded(row.width))
-        sample = make_sample(row, pipeline_config, (0, 0), size, str(row.frame_id))
+        sample = whole_frame_sample(row, pipeline_config)
+        records[row.frame_id] = _frame_record(row, truth.calib)
+        if frames < FIGURE_FRAMES:
+            atomic_write_bytes(out_dir / LEFT_FOLDER / f"{row.frame_id}.png", row.left_png)
         outputs = network(to_device(collate([sample]), torch.device("cpu")))
         disparity = outputs["disparity"][0, : row.height, : row.width].float().numpy()
         disparity = np.clip(disparity, 0, MAX_STORABLE_DISPARITY)
@@ -232,25 +276,25 @@ def predict(
             dense = out_dir / DENSE_TRUTH_FOLDER / f"{name}.png"
             atomic_write_bytes(dense, truth.dense_png)
         frames += 1
+    index = {"object_types": object_types, "frames": records}
+    atomic_write_bytes(out_dir / FRAMES_INDEX, (json.dumps(index, indent=1) + "\n").encode())
     return frames
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m model.predict", description=__doc__)
-    parser.add_argument("--ckpt", required=True, help="checkpoint.pt of a training run")
-    parser.add_argument("--shards", required=True, help="folder of shards, e.g. OUT/shards")
-    parser.add_argument("--split", default="val", help="split folder under --shards")
+def read_frames_index(pred_dir: Path) -> dict[str, Any]:
+    """The frames.json of a prediction folder: {"object_types": [...], "frames": {id: record}}."""
+    return json.loads((pred_dir / FRAMES_INDEX).read_text())
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_checkpoint_flag(parser)
+    add_split_flags(parser)
     parser.add_argument("--out", required=True)
     parser.add_argument("overrides", nargs="*", help="settings as key=value")
-    args = parser.parse_args(argv)
-    files = shard_files(Path(args.shards), [args.split])
-    if not files:
-        print(f"error: no shards in {Path(args.shards) / args.split}", file=sys.stderr)
-        return 2
+
+
+def run(args: argparse.Namespace) -> int:
+    files = split_shard_files(args)
     frames = predict(Path(args.ckpt), files, Path(args.out), list(args.overrides))
     print(f"predicted {frames} frames into {args.out}")
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,6 +1,6 @@
-"""Samples: one FrameRow (model.rows) -> the crop the network trains on, its anchors re-indexed.
+"""Samples: one FrameRow (data.rows) -> the crop the network trains on, its anchors re-indexed.
 
-A sample (model.batch keys without the batch axis; numpy arrays; H x W px the output size):
+A sample (model.data.batch keys without the batch axis; numpy arrays; H x W px the output size):
 - train: a crop of crop_height x crop_width at offsets (du, dv) px, multiples of the stride s,
   drawn uniformly from those keeping the crop inside the image, by a generator seeded with
   (seed, epoch, file, row group, row): the same crops for any world_size or num_workers. With
@@ -9,7 +9,7 @@ A sample (model.batch keys without the batch axis; numpy arrays; H x W px the ou
   teach the detector something (draw_crop_offset).
 - eval (train=False; crop=None follows train): the full image at (0, 0), padded to a multiple
   of PAD_MULTIPLE (and of s). An image smaller than the crop is padded as well.
-- disparity target: the row's LiDAR or dense truth, by model.rows.uses_dense_truth.
+- disparity target: the row's LiDAR or dense truth, by model.data.rows.uses_dense_truth.
 - padding (bottom and right only): images 0 after normalisation (the mean colour), disparity 0
   (no target), anchor labels -1 (ignored); P2 and P3 are unchanged by it.
 - anchors: stored targets live on the full image's grid (T, D, Hs, Ws); voxel (k, j, i) becomes
@@ -31,9 +31,9 @@ from typing import Any
 
 import numpy as np
 
-from model.batch import IGNORED, IMAGE_MEAN, IMAGE_STD, POSITIVE
 from model.config import TrainConfig
-from model.rows import FrameRow, uses_dense_truth
+from model.data.batch import IGNORED, IMAGE_MEAN, IMAGE_STD, POSITIVE
+from model.data.rows import FrameRow, uses_dense_truth
 from pipeline.config import PipelineConfig
 from pipeline.geometry.anchors import AnchorIndex
 from pipeline.geometry.uvd import pad_disparity
@@ -44,7 +44,7 @@ from pipeline.io.png import decode_disparity_png, decode_rgb_png
 PAD_MULTIPLE = 16
 #: Devkit difficulty levels of header targets (easy, moderate, hard; -1 is none).
 TARGET_DIFFICULTIES = (0, 1, 2)
-#: Streams of the seeded generators: the epoch's unit order (model.data) and the crops.
+#: Streams of the seeded generators: the epoch's unit order (model.data.dataset) and the crops.
 SHUFFLE_STREAM, CROP_STREAM = 0, 1
 #: 8-bit image range, for scaling to [0, 1] before normalising.
 PIXEL_MAX = 255.0
@@ -159,7 +159,7 @@ def make_sample(
     disparity_target: str = "auto",
 ) -> dict[str, Any]:
     """A row -> the sample of its crop at offset (du, dv) px (multiples of the grid stride) and size
-    (H, W) px (multiples of it too): model.batch's keys without B, numpy arrays. "disparity"
+    (H, W) px (multiples of it too): model.data.batch's keys without B, numpy arrays. "disparity"
     (H, W) px is the row's LiDAR or dense truth as disparity_target chooses (uses_dense_truth);
     ValueError when that is dense truth the row lacks or was read without."""
     stride = config.grid.stride

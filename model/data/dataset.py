@@ -1,6 +1,6 @@
 """The loader's sampling plan: Parquet shards -> one DDP rank's samples (ShardDataset), the same
-plan on every rank and DataLoader worker. Rows are read by model.rows, made into samples (crops,
-anchors, header targets) by model.samples and batched by model.collate.
+plan on every rank and DataLoader worker. Rows are read by data.rows, made into samples (crops,
+anchors, header targets) by model.data.samples and batched by model.data.collate.
 
 Work split, every step a function of the shard metadata, TrainConfig and the epoch alone, so each
 rank and DataLoader worker computes the same plan without talking to the others:
@@ -18,7 +18,7 @@ rank and DataLoader worker computes the same plan without talking to the others:
   worker b % num_workers, the order in which the DataLoader collects batches, so a rank's batches
   are the same for any num_workers and every rank yields the same number of batches.
 - the epoch reaches the workers through a shared-memory tensor: set_epoch(e) before iterating the
-  loader for epoch e, with persistent_workers True (model.collate.make_loader's choice) or False.
+  loader for epoch e, with persistent_workers True (data.collate.make_loader's choice) or False.
 - shards: every file has this trainer's schema version, one pipeline configuration and a grid
   matching TrainConfig.network (check_shards).
 """
@@ -26,7 +26,7 @@ rank and DataLoader worker computes the same plan without talking to the others:
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -36,40 +36,40 @@ import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
 from model.config import TrainConfig
-from model.rows import FrameRow, read_row_group
-from model.samples import PAD_MULTIPLE, SHUFFLE_STREAM, draw_crop_offset, make_sample
+from model.data.rows import FrameRow, read_row_group
+from model.data.samples import PAD_MULTIPLE, SHUFFLE_STREAM, draw_crop_offset, make_sample
 from pipeline.config import PipelineConfig
-from pipeline.io.shards import read_shard_metadata
+from pipeline.io.shards import read_shard_footers, read_shard_metadata, shard_metadata_of
 from schemas.frames import SCHEMA_VERSION
-
-
-def shard_files(shards: Path, splits: Sequence[str]) -> list[Path]:
-    """The shard files (*.parquet) of the given split folders under shards, sorted."""
-    return sorted(p for split in splits for p in (Path(shards) / split).glob("*.parquet"))
 
 
 def read_pipeline_config(path: Path) -> PipelineConfig:
     """The pipeline configuration recorded in a shard's metadata; ValueError naming the file
     when it is unreadable."""
-    meta = read_shard_metadata(path)
+    return pipeline_config_of(read_shard_metadata(path), path)
+
+
+def pipeline_config_of(meta: dict, path: Path) -> PipelineConfig:
+    """The pipeline configuration in a shard's parsed metadata; ValueError naming the file."""
     try:
         return PipelineConfig.from_dict(meta["config"])
     except (KeyError, TypeError) as error:
         raise ValueError(f"{path}: unreadable pipeline configuration ({error})") from error
 
 
-def check_shards(shard_files: Sequence[Path], config: TrainConfig) -> PipelineConfig:
-    """The pipeline configuration shared by the shards; ValueError naming the file that has another
-    schema version, another configuration, or a grid unlike TrainConfig.network's."""
+def check_shards(footers: Mapping[Path, pq.FileMetaData], config: TrainConfig) -> PipelineConfig:
+    """The pipeline configuration shared by the shards (path -> footer, read_shard_footers);
+    ValueError naming the file that has another schema version, another configuration, or a grid
+    unlike TrainConfig.network's."""
     network, first, first_hash = config.network, None, None
-    for path in shard_files:
-        meta = read_shard_metadata(path)
+    for path, footer in footers.items():
+        meta = shard_metadata_of(footer, path)
         if meta.get("schema_version") != SCHEMA_VERSION:
             raise ValueError(
                 f"{path}: schema version {meta.get('schema_version')}, "
                 f"this trainer reads {SCHEMA_VERSION}"
             )
-        pipeline = read_pipeline_config(path)
+        pipeline = pipeline_config_of(meta, path)
         grid, templates = pipeline.grid, len(pipeline.anchors.templates)
         got = (grid.stride, grid.disparity_stride, grid.max_disparity, templates)
         want = (network.stride, network.stride, network.max_disparity, network.num_templates)
@@ -113,7 +113,8 @@ class ShardDataset(IterableDataset):
         self.config = config
         self.rank, self.world_size, self.train = rank, world_size, train
         self.crop = train if crop is None else crop
-        self.pipeline_config = check_shards(self.shard_files, config)
+        footers = read_shard_footers(self.shard_files)
+        self.pipeline_config = check_shards(footers, config)
         self.stride = self.pipeline_config.grid.stride
         if config.crop_height % self.stride or config.crop_width % self.stride:
             raise ValueError(
@@ -123,7 +124,7 @@ class ShardDataset(IterableDataset):
         self.pad_multiple = math.lcm(PAD_MULTIPLE, self.stride)
         units = []  # (file, row group, rows)
         for f, path in enumerate(self.shard_files):
-            metadata = pq.read_metadata(path)
+            metadata = footers[path]
             for g in range(metadata.num_row_groups):
                 if metadata.row_group(g).num_rows:
                     units.append((f, g, metadata.row_group(g).num_rows))

@@ -14,7 +14,7 @@ for prediction FrameTruth, what scoring it needs besides (one read of the row gr
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -132,12 +132,12 @@ def read_row_group(path: Path, row_group: int, disparity_target: str = "auto") -
 
 
 def read_row_group_with_truth(
-    path: Path, row_group: int, disparity_target: str = "auto"
+    parquet: pq.ParquetFile, row_group: int, disparity_target: str = "auto"
 ) -> list[tuple[FrameRow, FrameTruth]]:
-    """One row group of a shard, read once -> (FrameRow as read_row_group gives it, FrameTruth)
-    of every row, in stored order."""
+    """One row group of an open shard, read once -> (FrameRow as read_row_group gives it,
+    FrameTruth) of every row, in stored order."""
     columns = [*_COLUMNS, *_TRUTH_COLUMNS]
-    table = pq.ParquetFile(path).read_row_group(row_group, columns=columns)
+    table = parquet.read_row_group(row_group, columns=columns)
     stored = table.column(DENSE_COLUMN).to_pylist()
     rows = _frame_rows(table, disparity_target, lambda: stored)
     objects = table.column("objects").to_pylist()
@@ -153,12 +153,16 @@ def read_row_group_with_truth(
     return list(zip(rows, truths, strict=True))
 
 
-def read_frames(files: Sequence[Path]) -> Iterator[tuple[FrameRow, FrameTruth]]:
-    """(FrameRow, FrameTruth) of every frame of the shard files, in file order, each row group
-    read once (disparity_target "auto")."""
-    for path in files:
-        for group in range(pq.ParquetFile(path).num_row_groups):
-            yield from read_row_group_with_truth(path, group)
+def read_frames(
+    footers: Mapping[Path, pq.FileMetaData],
+) -> Iterator[tuple[FrameRow, FrameTruth]]:
+    """(FrameRow, FrameTruth) of every frame of the shards (path -> footer, as
+    pipeline.io.shards.read_shard_footers gives them), in their order: no footer read again, each
+    row group read once (disparity_target "auto")."""
+    for path, footer in footers.items():
+        parquet = pq.ParquetFile(path, metadata=footer)
+        for group in range(footer.num_row_groups):
+            yield from read_row_group_with_truth(parquet, group)
 
 
 def _frame_rows(

@@ -1,0 +1,41 @@
+"""The flags that several `python -m model` commands share, declared once, and the shard files
+they name (a missing split is one clear error, not an empty run)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from pipeline.io.shards import list_shards
+
+#: Exit status of a command given no usable input: no shards, a bad file (as `python -m pipeline`).
+EXIT_BAD_INPUT = 2
+DEFAULT_SPLIT = "val"
+
+
+class NoShardsError(Exception):
+    """A command was pointed at a split folder that holds no shard."""
+
+
+def add_checkpoint_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--ckpt", required=True, help="checkpoint.pt of a training run")
+
+
+def add_shards_flag(parser: argparse.ArgumentParser, help: str | None = None) -> None:
+    parser.add_argument(
+        "--shards", required=True, help=help or "shard folder of a pipeline run, e.g. OUT/shards"
+    )
+
+
+def add_split_flags(parser: argparse.ArgumentParser) -> None:
+    """--shards and --split: the frames a prediction-side command reads."""
+    add_shards_flag(parser)
+    parser.add_argument("--split", default=DEFAULT_SPLIT, help="split folder under --shards")
+
+
+def split_shard_files(args: argparse.Namespace) -> list[Path]:
+    """The shard files of args.split under args.shards; NoShardsError naming the folder if none."""
+    files = list_shards(args.shards, [args.split])
+    if not files:
+        raise NoShardsError(f"no shards in {Path(args.shards) / args.split}")
+    return files
