@@ -29,14 +29,14 @@ help:
 	@echo "make anchor-sweep [DATA=kitti_root]      candidate anchor designs against recall (synthetic set without DATA)"
 	@echo "make inspect FRAME=000123                pictures of one frame from its shard row"
 	@echo "make train [SHARDS=...] [PRESET=tiny|full] [SCHEDULE=cpu] [ARGS='key=value ...']"
-	@echo "                                          train in stages: disparity, then the detector on it held fixed"
+	@echo "                                          train in stages: disparity, detector warm-up, then jointly"
 	@echo "make train-paper [SCENEFLOW=...] [RAW=... SPLIT=eigen_train_list] [OBJECT=...] [PRESET=tiny|full] [ARGS=...]"
 	@echo "                                          the paper's three stages: Scene Flow, KITTI raw, KITTI object"
 	@echo "                                          (synthetic layouts without data; shards built first)"
 	@echo "make eval [CKPT=...] [SHARDS=...] [EVAL_ARGS=...]  predict the val split, score it, write report.md"
 	@echo "make eval-vkitti2 [VKITTI2=...] [CKPT=...] the Virtual KITTI 2 depth table (synthetic layout without data)"
 	@echo "make diagnose [CKPT=...] [SHARDS=...] [DIAGNOSE_FRAMES=N]  proposal recall, header and disparity oracles, AP"
-	@echo "make ablation [ABLATION_BUDGET=epochs=8] the paper's ablation tables, one training a row"
+	@echo "make ablation [ABLATION_BUDGET=1]        the paper's ablation from one disparity checkpoint, with seeds"
 	@echo "make test                                 lint, format check and the test suite"
 	@echo "make bench                                speed, scaling, memory, scale projection and peers"
 	@echo "make bench-peers                          ours beside disparity-only scripts, same frames"
@@ -170,7 +170,7 @@ ABLATION_OUT ?= $(OUT)/ablation
 ABLATION_BUDGET ?=
 ablation: setup $(RECIPE_SHARDS_PREREQ)
 	$(PY) -m model ablation --shards $(MODEL_SHARDS) --out $(ABLATION_OUT) --preset $(PRESET) \
-	    $(ABLATION_BUDGET)
+	    $(if $(ABLATION_BUDGET),--budget $(ABLATION_BUDGET))
 
 FRAME ?= 000000
 inspect: setup

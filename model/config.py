@@ -24,6 +24,13 @@ FUSION_MODES = ("none", "2d", "occupancy")
 DETECTION_INPUTS = ("volume", "aggregated")
 LEARNING_RATE_STAGES = {"pretrain": 1e-3, "kitti": 5e-4, "finetune": 1e-4}
 RPN_LOSSES = ("focal", "sampled")
+#: Batch norm of the stereo network in training: "batch" normalises with each batch's statistics
+#: and updates the running ones (PSMNet); "running" uses and keeps the running statistics while
+#: the weights train (StereoObjectMatchingNet.keep_stereo_running_statistics).
+BATCH_NORM_MODES = ("batch", "running")
+#: Arithmetic of the training step's and of prediction's forward (model.training.precision):
+#: "auto" is bfloat16 autocast where it is faster and holds accuracy, else float32.
+PRECISIONS = ("auto", "float32", "bfloat16")
 #: What a sample's disparity target is (model.data.rows.uses_dense_truth): "auto" the dense ground
 #: truth for rows without LiDAR (Scene Flow, Virtual KITTI 2), the LiDAR disparity otherwise;
 #: "lidar" always the sparse LiDAR disparity_png; "dense" always disparity_dense_png.
@@ -137,12 +144,20 @@ class TrainConfig:
     # Train the detector heads only (StereoObjectMatchingNet.freeze_stereo): the stereo network
     # of --init runs without gradients, a step costs a fraction of a joint one.
     freeze_stereo: bool = False
+    batch_norm: str = "batch"  # one of BATCH_NORM_MODES, for the stereo network's batch norms
+    precision: str = "auto"  # one of PRECISIONS, of the training step
+    prediction_precision: str = "auto"  # one of PRECISIONS, of prediction and diagnosis
 
     def __post_init__(self) -> None:
         if self.lr_stage not in LEARNING_RATE_STAGES:
             raise ValueError(f"lr_stage must be one of {tuple(LEARNING_RATE_STAGES)}")
         if self.rpn_loss not in RPN_LOSSES:
             raise ValueError(f"rpn_loss must be one of {RPN_LOSSES}")
+        for name in ("precision", "prediction_precision"):
+            if getattr(self, name) not in PRECISIONS:
+                raise ValueError(f"{name} must be one of {PRECISIONS}")
+        if self.batch_norm not in BATCH_NORM_MODES:
+            raise ValueError(f"batch_norm must be one of {BATCH_NORM_MODES}")
         if self.disparity_target not in DISPARITY_TARGETS:
             raise ValueError(f"disparity_target must be one of {DISPARITY_TARGETS}")
         if self.freeze_stereo and self.network.detection == "none":

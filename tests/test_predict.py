@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from collections import Counter
 from pathlib import Path
 
@@ -41,6 +42,22 @@ def test_result_lines_recover_a_labelled_object(synthetic_shards: Path) -> None:
     np.testing.assert_allclose(again.score, [0.9])
 
 
+def test_boxes_an_untrained_header_can_give_are_no_results(synthetic_shards: Path) -> None:
+    """Overflowed or absurdly far boxes (d of 1e-43 px makes P2's and P3's rays parallel in
+    float64) are dropped, the sane one of the same frame kept."""
+    row = pq.read_table(next((synthetic_shards / "val").glob("*.parquet"))).to_pylist()[0]
+    calib = calibration_from_row(row)
+    sane = [300.0, 100.0, 20.0]
+    detections = Detections(
+        center_uvd=np.array([sane, [300.0, 100.0, 1e-43], [np.inf, 100.0, 20.0], sane]),
+        size=np.array([[1.5, 1.6, 3.9]] * 3 + [[1.5, np.nan, 3.9]]),
+        rotation_y=np.zeros(4),
+        score=np.full(4, 0.9),
+    )
+    labels, scores = result_labels(detections, calib, row["width"], row["height"], "Car")
+    assert len(labels) == 1 and np.all(np.isfinite(labels.location))
+
+
 def test_eval_writes_kitti_files_and_a_report(synthetic_shards: Path, tmp_path: Path) -> None:
     torch.set_num_threads(2)
     run = tmp_path / "run"
@@ -49,12 +66,15 @@ def test_eval_writes_kitti_files_and_a_report(synthetic_shards: Path, tmp_path: 
     scores = evaluate_checkpoint(run / "checkpoint.pt", synthetic_shards, tmp_path / "eval")
     frames = sorted(p.stem for p in (tmp_path / "eval" / "gt_label_2").glob("*.txt"))
     assert scores["frames"] == len(frames) > 0
-    for folder, suffix in (("data", ".txt"), ("disparity", ".png"), ("gt_disparity", ".png")):
+    for folder, suffix in (("data", ".txt"), ("data_network", ".txt"), ("disparity", ".png"),
+                           ("gt_disparity", ".png")):  # fmt: skip
         assert sorted(p.stem for p in (tmp_path / "eval" / folder).glob(f"*{suffix}")) == frames
     assert np.isfinite(scores["depth"]["rmse"]) and scores["disparity"]["epe"] > 0
     assert set(scores["detection"]) >= {"Car"}
     report = write_report(tmp_path, "test", {"one step": scores}).read_text()
-    assert "| one step | Car |" in report and "Abs Rel" in report
+    assert "| one step | network | Car |" in report and "Abs Rel" in report
+    assert scores["fits"] and "| one step | network + fits | Car |" in report
+    assert set(scores["detection_network"]) == set(scores["detection"])
     with pytest.raises(FileNotFoundError):
         evaluate_checkpoint(run / "checkpoint.pt", synthetic_shards, tmp_path / "x", "nosplit")
 
@@ -120,3 +140,50 @@ def test_ablation_rows_are_distinct_but_method_9_is_method_5() -> None:
     assert len(set(rows.values())) == len(rows) - 1
     for settings in rows.values():
         with_overrides(TINY, list(settings))  # every row is a valid configuration
+
+
+def test_a_tiny_ablation_writes_its_tables_json_and_figure(
+    synthetic_shards: Path, tmp_path: Path
+) -> None:
+    """The whole ablation at one step a part: one shared disparity run, methods 1 and 5 from it
+    (method 5 warmed up on the fixed stereo network, then joint), scored like make eval."""
+    from model.evaluation.ablation import AblationBudget, run_ablation
+
+    torch.set_num_threads(2)
+    budget = AblationBudget(1, 1, 1)
+    report = run_ablation(synthetic_shards, tmp_path, "tiny", budget, FAST, ["1", "5"], 1)
+    result = json.loads((tmp_path / "ablation.json").read_text())
+    assert list(result["methods"]) == ["1: PSMNet (no detection)", "5: + select (RoISelect)"]
+    shared = json.loads((tmp_path / "shared" / "summary.json").read_text())
+    assert shared["config"]["network"]["detection"] == "none" and shared["steps"] == 1
+    continued = json.loads((tmp_path / "method_1/seed_0/continued/summary.json").read_text())
+    assert continued["steps"] == budget.row_steps
+    assert continued["init_checkpoint"] == str(tmp_path / "shared" / "checkpoint.pt")
+    warm = json.loads((tmp_path / "method_5/seed_0/warmup/summary.json").read_text())
+    assert warm["freeze_stereo"] and warm["init_checkpoint"] == continued["init_checkpoint"]
+    assert warm["gradients_at_start"] is None  # the stereo network is fixed there
+    joint = json.loads((tmp_path / "method_5/seed_0/joint/summary.json").read_text())
+    assert not joint["freeze_stereo"] and joint["batch_norm"] == "running"
+    assert joint["init_checkpoint"].endswith("warmup/checkpoint.pt")
+    norms = joint["gradients_at_start"]["gradient_norm"]
+    assert norms["disp"]["features"] > 0 and norms["disp"]["volume"] > 0
+    assert 0 <= joint["gradients_at_start"]["roi_kept_share"] <= 1
+    figures = result["methods"]["5: + select (RoISelect)"]["figures"]
+    assert figures["rmse_m"]["values"] == [figures["rmse_m"]["mean"]]
+    text = report.read_text()
+    assert "| 5: + select (RoISelect) | 1 |" in text and "network + fits" in text
+    assert (tmp_path / "ablation.png").stat().st_size > 5_000
+    trained = tmp_path / "method_1/seed_0/continued/checkpoint.pt"
+    stamp = trained.stat().st_mtime_ns
+    again = run_ablation(synthetic_shards, tmp_path, "tiny", budget, FAST, ["1"], 1)
+    assert "| 1: PSMNet (no detection) | 1 |" in again.read_text()
+    assert trained.stat().st_mtime_ns == stamp  # a finished run is read, not trained again
+
+
+def test_ablation_spreads_are_over_the_seeds_that_have_a_figure() -> None:
+    from model.evaluation.ablation import aggregate
+
+    spread = aggregate([{"rmse_m": 2.0, "ap": None}, {"rmse_m": 4.0, "ap": 10.0},
+                        {"rmse_m": 3.0, "ap": None}])  # fmt: skip
+    assert spread["rmse_m"] == {"mean": 3.0, "min": 2.0, "max": 4.0, "values": [2.0, 4.0, 3.0]}
+    assert spread["ap"]["mean"] == 10.0 and spread["ap"]["values"] == [10.0]

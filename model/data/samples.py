@@ -202,3 +202,12 @@ def make_sample(
         "crop_offset": np.array(offset, dtype=np.int64),
         "frame_id": row.frame_id,
     }
+
+
+def whole_frame_sample(
+    row: FrameRow, pipeline_config: PipelineConfig, multiple: int
+) -> dict[str, Any]:
+    """A frame's sample for prediction and held-out scoring: the whole image, padded right and
+    below (make_sample's padding) to a multiple of `multiple` px, the network's input multiple."""
+    size = tuple(-(-n // multiple) * multiple for n in (row.height, row.width))
+    return make_sample(row, pipeline_config, (0, 0), size, str(row.frame_id))

@@ -1,19 +1,38 @@
-"""`make ablation` / `python -m model ablation`: the paper's ablation tables, one training a row.
+"""`make ablation` / `python -m model ablation`: the paper's ablation tables, answered with seeds.
 
-Every row trains the same preset with the same budget (epochs, seed, data) and differs only in
-the switches below; each is then predicted and scored on the validation split like `make eval`.
-Table 1 (detection modules and RoI sampling) is the paper's methods 1-5, table 2 (input volume
-and fusion type) its methods 6-9; method 9 is method 5, trained once.
+Every row starts from one shared disparity checkpoint (stage 1, trained once, `shared/`) and gets
+the same number of steps after it (AblationBudget.row_steps):
+- method 1 (plain PSMNet) continues disparity-only training for all of them, at the joint rate;
+- methods 2-9 warm their detector modules up on the fixed stereo network (warmup_steps), then
+  train the whole network jointly with L_disp + L_rpn + 2 L_header (joint_steps), as `make train`.
+Methods 1, 2 and 5 run with SEEDED_METHODS_SEEDS seeds (a seed sets the new heads' initialisation
+and the data order), the others with one. Each run is predicted and scored on the validation
+split like `make eval`, both result rows ("network", "network + fits"). Table 1 (detection
+modules and RoI sampling) is the paper's methods 1-5, table 2 (input volume and fusion type) its
+methods 6-9; method 9 is method 5, trained once. A finished run (its eval/metrics.json) is not
+run again, so an interrupted ablation continues where it stopped.
+
+Writes OUT/report.md (per method the mean and min-max over seeds, beside the paper's figures),
+OUT/ablation.json and OUT/ablation.png (depth RMSE and boundary-band EPE per method, one dot a
+seed).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import time
 from collections.abc import Sequence
+from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
-from model.evaluation.report import evaluate_checkpoint, write_report
+import numpy as np
+
+from model.evaluation.report import FITS_ROW, NETWORK_ROW, evaluate_checkpoint, result_rows
 from model.flags import add_shards_flag
+from model.training.checkpoint import CHECKPOINT_NAME
+from model.training.schedule import JOINT_STAGE_SETTINGS
 from model.training.train import main as train_main
 
 #: (method, switches) of the paper's Table "detection modules and RoI sampling".
@@ -38,6 +57,51 @@ DETECTION_DEFAULTS = [
     "network.detect_on=volume",
 ]
 FUSION_DEFAULTS = ["network.detection=rpn+header", "network.sampling=deep+select"]
+#: What the paper reports (Tables "ablation-sampling" and "ablation-fusion"): method -> (depth
+#: RMSE, AP BEV, AP 3D moderate at IoU 0.7); table 2's depth column is another metric than table
+#: 1's RMSE (its values are near 0.11), so it is quoted as printed.
+PAPER_ROWS = {
+    "1": (2.847, None, None),
+    "2": (1.938, None, None),
+    "3": (1.934, 21.77, 13.72),
+    "4": (1.924, 25.80, 16.90),
+    "5": (1.842, 30.92, 19.88),
+    "6": (0.139, 28.94, 17.96),
+    "7": (0.116, 25.73, 12.08),
+    "8": (0.113, 24.49, 15.71),
+    "9": (0.111, 30.92, 19.88),
+}
+#: Methods run with several seeds (the paper's baseline, its first detection row and its model).
+SEEDED_METHODS = ("1", "2", "5")
+SEEDED_METHODS_SEEDS = 3
+#: Folder of the shared disparity stage under OUT.
+SHARED_FOLDER = "shared"
+#: The shared stage's settings (the "cpu" schedule's stage 1 rate; its steps are the budget's).
+DISPARITY_SETTINGS = ("network.detection=none", "lr_stage=pretrain")
+WARMUP_SETTINGS = ("freeze_stereo=true", "lr_stage=pretrain")
+#: Method 1's continuation: disparity only, at the joint stage's rate.
+CONTINUATION_SETTINGS = ("network.detection=none", "lr_stage=finetune")
+#: Epochs a run may last at most; its steps are set by --max-steps (the budget).
+UNBOUNDED_EPOCHS = "epochs=1000"
+
+
+@dataclass(frozen=True)
+class AblationBudget:
+    """Steps of each part; `scale` multiplies all of them (ABLATION_BUDGET)."""
+
+    disparity_steps: int = 840  # the shared stage 1, as the "cpu" schedule's (7 epochs of 120)
+    warmup_steps: int = 240  # methods 2-9: detector modules on the fixed stereo network
+    joint_steps: int = 240  # then the whole network
+
+    def scaled(self, scale: float) -> AblationBudget:
+        if scale <= 0:
+            raise ValueError(f"budget scale must be > 0, got {scale}")
+        return AblationBudget(*(max(1, round(n * scale)) for n in asdict(self).values()))
+
+    @property
+    def row_steps(self) -> int:
+        """Steps every row trains after the shared stage."""
+        return self.warmup_steps + self.joint_steps
 
 
 def row_settings(defaults: Sequence[str], switches: Sequence[str]) -> tuple[str, ...]:
@@ -45,66 +109,222 @@ def row_settings(defaults: Sequence[str], switches: Sequence[str]) -> tuple[str,
     return tuple(sorted({s.split("=")[0]: s for s in [*defaults, *switches]}.values()))
 
 
-def _slug(name: str) -> str:
+def method_id(name: str) -> str:
     return name.split(":")[0].strip()
 
 
-def run_ablation(shards: Path, out_dir: Path, preset: str, budget: Sequence[str]) -> Path:
-    """Train, predict and score every row; write out_dir/report.md with both tables."""
-    scores: dict[str, dict] = {}
+def _train(shards: Path, out: Path, preset: str, steps: int, settings: Sequence[str],
+           init: Path | None) -> Path:  # fmt: skip
+    """One training run of `steps` steps into out (skipped when its checkpoint is there)."""
+    checkpoint = out / CHECKPOINT_NAME
+    if checkpoint.is_file():
+        return checkpoint
+    argv = ["--shards", str(shards), "--out", str(out), "--preset", preset,
+            "--max-steps", str(steps)]  # fmt: skip
+    if init is not None:
+        argv += ["--init", str(init)]
+    status = train_main([*argv, UNBOUNDED_EPOCHS, *settings])
+    if status:
+        raise SystemExit(f"ablation run {out} failed with status {status}")
+    return checkpoint
+
+
+def run_method(
+    shards: Path, run: Path, preset: str, budget: AblationBudget, settings: Sequence[str],
+    shared: Path, extra: Sequence[str],
+) -> dict[str, Any]:  # fmt: skip
+    """Train one row (one seed) from the shared checkpoint and score it; its metrics.json."""
+    metrics = run / "eval" / "metrics.json"
+    if metrics.is_file():
+        return json.loads(metrics.read_text())
+    start = time.perf_counter()
+    if "network.detection=none" in settings:
+        final = _train(shards, run / "continued", preset, budget.row_steps,
+                       [*settings, *CONTINUATION_SETTINGS, *extra], shared)  # fmt: skip
+    else:
+        warm = _train(shards, run / "warmup", preset, budget.warmup_steps,
+                      [*settings, *WARMUP_SETTINGS, *extra], shared)  # fmt: skip
+        final = _train(shards, run / "joint", preset, budget.joint_steps,
+                       [*settings, *JOINT_STAGE_SETTINGS, *extra], warm)  # fmt: skip
+    train_seconds = time.perf_counter() - start
+    scores = evaluate_checkpoint(final, shards, run / "eval")
+    scores["train_seconds"] = train_seconds
+    metrics.write_text(json.dumps(scores, indent=2) + "\n")
+    return scores
+
+
+# ----------------------------------------------------------------------------- figures of a run
+def _ap(detection: dict[str, Any] | None, overlap: str, metric: str) -> float | None:
+    """Car AP40 moderate of one result row at an IoU ("0.5" or "0.7"), None without it."""
+    if not detection:
+        return None
+    key = "Car@0.5" if overlap == "0.5" else "Car"
+    values = detection.get(key, {}).get(metric, {}).get("AP40")
+    return None if values is None else float(values[1])
+
+
+def run_figures(scores: dict[str, Any]) -> dict[str, float | None]:
+    """The figures a seed contributes: depth and disparity over the image and in the boundary
+    band, and AP40 moderate BEV / 3D at IoU 0.5 and 0.7 of both result rows."""
+    boundary = scores.get("boundary") or {}
+    figures: dict[str, float | None] = {
+        "rmse_m": scores["depth"]["rmse"],
+        "abs_rel": scores["depth"]["abs_rel"],
+        "epe_px": scores["disparity"]["epe"],
+        "boundary_epe_px": (boundary.get("disparity") or {}).get("epe"),
+        "boundary_rmse_m": (boundary.get("depth") or {}).get("rmse"),
+    }
+    rows = result_rows(scores) if scores.get("detection_network") is not None else {}
+    for output in (NETWORK_ROW, FITS_ROW):
+        for overlap in ("0.5", "0.7"):
+            for metric in ("bev", "3d"):
+                figures[f"{output} {metric} @{overlap}"] = _ap(rows.get(output), overlap, metric)
+    return figures
+
+
+def aggregate(per_seed: Sequence[dict[str, float | None]]) -> dict[str, dict[str, Any]]:
+    """figure -> mean, min, max over the seeds that have it, and the values themselves."""
+    summary = {}
+    for key in per_seed[0]:
+        values = [s[key] for s in per_seed if s[key] is not None]
+        summary[key] = {"mean": float(np.mean(values)) if values else None,
+                        "min": min(values) if values else None,
+                        "max": max(values) if values else None, "values": values}  # fmt: skip
+    return summary
+
+
+def run_ablation(
+    shards: Path, out_dir: Path, preset: str, budget: AblationBudget, extra: Sequence[str] = (),
+    methods_run: Sequence[str] | None = None, seeds: int = SEEDED_METHODS_SEEDS,
+) -> Path:  # fmt: skip
+    """The shared stage, every row (of methods_run, all by default) and seed (`seeds` for the
+    SEEDED_METHODS), then report.md, ablation.json and ablation.png."""
+    start = time.perf_counter()
+    shared = _train(shards, out_dir / SHARED_FOLDER, preset, budget.disparity_steps,
+                    [*DISPARITY_SETTINGS, *extra], None)  # fmt: skip
     tables = ((DETECTION_ROWS, DETECTION_DEFAULTS), (FUSION_ROWS, FUSION_DEFAULTS))
-    trained: dict[tuple[str, ...], dict] = {}
+    trained: dict[tuple[str, ...], dict[str, Any]] = {}
+    methods: dict[str, dict[str, Any]] = {}
     for rows, defaults in tables:
         for name, switches in rows:
+            if methods_run is not None and method_id(name) not in methods_run:
+                continue
             settings = row_settings(defaults, switches)
             if settings not in trained:
-                run = out_dir / f"method_{_slug(name)}"
-                args = ["--shards", str(shards), "--out", str(run), "--preset", preset]
-                train_main([*args, *budget, *settings])
-                trained[settings] = evaluate_checkpoint(run / "checkpoint.pt", shards, run / "eval")
-            scores[name] = trained[settings]
-    notes = [f"Preset {preset}, the same budget for every row: {' '.join(budget) or 'defaults'}."]
-    detection = {name: scores[name] for name, _ in DETECTION_ROWS}
-    fusion = {name: scores[name] for name, _ in FUSION_ROWS}
-    first = write_report(out_dir / "detection", "Ablation: detection modules and RoI sampling",
-                         detection, notes)  # fmt: skip
-    second = write_report(out_dir / "fusion", "Ablation: input volume and fusion type",
-                          fusion, notes)  # fmt: skip
-    summary = ["# Ablation summary", "", *notes, "", *summary_table(scores), ""]
+                per_seed = []
+                for seed in range(seeds if method_id(name) in SEEDED_METHODS else 1):
+                    run = out_dir / f"method_{method_id(name)}" / f"seed_{seed}"
+                    per_seed.append(run_figures(run_method(shards, run, preset, budget,
+                                                           [*settings, f"seed={seed}"], shared,
+                                                           extra)))  # fmt: skip
+                trained[settings] = {"settings": list(settings), "seeds": len(per_seed),
+                                     "figures": aggregate(per_seed)}  # fmt: skip
+            methods[name] = trained[settings]
+    result = {"preset": preset, "budget": asdict(budget), "extra_settings": list(extra),
+              "seconds": time.perf_counter() - start, "methods": methods}  # fmt: skip
+    (out_dir / "ablation.json").write_text(json.dumps(result, indent=2) + "\n")
+    plot_ablation(methods, out_dir / "ablation.png")
     path = out_dir / "report.md"
-    path.write_text("\n".join(summary) + "\n" + first.read_text() + "\n" + second.read_text())
+    path.write_text("\n".join(report_lines(result)) + "\n")
     return path
 
 
-def _cell(value: float | None, pattern: str) -> str:
-    return "-" if value is None else pattern.format(value)
+# ----------------------------------------------------------------------------- report
+def _spread(figure: dict[str, Any], pattern: str) -> str:
+    if figure["mean"] is None:
+        return "-"
+    text = pattern.format(figure["mean"])
+    if len(figure["values"]) > 1:
+        text += f" ({pattern.format(figure['min'])}-{pattern.format(figure['max'])})"
+    return text
 
 
-def summary_table(scores: dict[str, dict]) -> list[str]:
-    """Markdown: per method its disparity EPE (whole image, and in the band around object
-    outlines where the paper says detection helps) next to its Car AP40 (moderate) at IoU 0.5."""
-    lines = ["| method | EPE px | boundary EPE px | AP 2D @0.5 | AP BEV @0.5 | AP 3D @0.5 |",
-             "|" + " --- |" * 6]  # fmt: skip
-    for name, row in scores.items():
-        boundary = (row.get("boundary") or {}).get("disparity", {}).get("epe")
-        car = row["detection"].get("Car@0.5", {})
-        aps = [car.get(m, {}).get("AP40", [None] * 3)[1] for m in ("2d", "bev", "3d")]
-        cells = [_cell(row["disparity"]["epe"], "{:.2f}"), _cell(boundary, "{:.2f}"),
-                 *(_cell(ap, "{:.2f}") for ap in aps)]  # fmt: skip
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+def _paper(value: float | None) -> str:
+    return "-" if value is None else f"{value:g}"
+
+
+def report_lines(result: dict[str, Any]) -> list[str]:
+    """Markdown: the settings, then per method its figures (mean, min-max over seeds) beside
+    the paper's."""
+    budget = result["budget"]
+    lines = ["# Ablation", "",
+             f"Preset {result['preset']}; shared disparity stage {budget['disparity_steps']} "
+             f"steps; every row {budget['warmup_steps'] + budget['joint_steps']} steps after it "
+             f"(methods 2-9: {budget['warmup_steps']} warm-up on the fixed stereo network, then "
+             f"{budget['joint_steps']} joint; method 1: disparity only); "
+             f"{result['seconds'] / 60:.0f} min in all. Means over seeds, min-max in brackets.",
+             "", "## Depth and disparity", "",
+             "| method | seeds | RMSE m | Abs Rel | EPE px | boundary EPE px | boundary RMSE m "
+             "| paper RMSE |", "|" + " --- |" * 8]  # fmt: skip
+    for name, method in result["methods"].items():
+        f = method["figures"]
+        cells = [_spread(f["rmse_m"], "{:.3f}"), _spread(f["abs_rel"], "{:.4f}"),
+                 _spread(f["epe_px"], "{:.3f}"), _spread(f["boundary_epe_px"], "{:.3f}"),
+                 _spread(f["boundary_rmse_m"], "{:.3f}")]  # fmt: skip
+        paper = PAPER_ROWS[method_id(name)][0]
+        lines.append(f"| {name} | {method['seeds']} | " + " | ".join(cells)
+                     + f" | {_paper(paper)} |")  # fmt: skip
+    lines += ["", "## Detection: Car AP40, moderate", "",
+              "| method | output | BEV @0.5 | 3D @0.5 | BEV @0.7 | 3D @0.7 | paper BEV / 3D @0.7 |",
+              "|" + " --- |" * 7]  # fmt: skip
+    for name, method in result["methods"].items():
+        f = method["figures"]
+        paper = PAPER_ROWS[method_id(name)]
+        for output in (NETWORK_ROW, FITS_ROW):
+            cells = [_spread(f[f"{output} {m} @{o}"], "{:.2f}")
+                     for o in ("0.5", "0.7") for m in ("bev", "3d")]  # fmt: skip
+            lines.append(f"| {name} | {output} | " + " | ".join(cells)
+                         + f" | {_paper(paper[1])} / {_paper(paper[2])} |")  # fmt: skip
+    lines += ["", "![depth RMSE and boundary EPE per method, one dot a seed](ablation.png)"]
     return lines
+
+
+def plot_ablation(methods: dict[str, dict[str, Any]], path: Path) -> None:
+    """Depth RMSE and boundary-band EPE per method, one dot a seed, the mean as a bar."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(1, 2, figsize=(11, 4))
+    names = list(methods)
+    for ax, key, label in ((axes[0], "rmse_m", "depth RMSE (m)"),
+                           (axes[1], "boundary_epe_px", "boundary-band EPE (px)")):  # fmt: skip
+        for x, name in enumerate(names):
+            figure_of = methods[name]["figures"][key]
+            values = figure_of["values"]
+            ax.scatter([x] * len(values), values, color="tab:blue", s=18, zorder=3)
+            if figure_of["mean"] is not None:
+                ax.hlines(figure_of["mean"], x - 0.3, x + 0.3, color="tab:red")
+        ax.set_xticks(range(len(names)), [method_id(n) for n in names])
+        ax.set_xlabel("method")
+        ax.set_ylabel(label)
+        ax.grid(axis="y", alpha=0.3)
+    figure.suptitle("Ablation: one dot a seed, the red bar their mean")
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_shards_flag(parser, "folder with train/ and val/ shards")
     parser.add_argument("--out", required=True)
     parser.add_argument("--preset", default="tiny")
-    parser.add_argument("budget", nargs="*", help="settings shared by every row, e.g. epochs=8")
+    parser.add_argument("--budget", type=float, default=1.0,
+                        help="scale of every part's steps (ABLATION_BUDGET; 1: the default, "
+                        "about 2 hours on 2 CPU cores)")  # fmt: skip
+    parser.add_argument("--methods", help="comma-separated methods to run (all by default)")
+    parser.add_argument("--seeds", type=int, default=SEEDED_METHODS_SEEDS,
+                        help=f"seeds of methods {', '.join(SEEDED_METHODS)}")  # fmt: skip
+    parser.add_argument("settings", nargs="*", help="key=value settings shared by every run")
 
 
 def run(args: argparse.Namespace) -> int:
+    budget = AblationBudget().scaled(args.budget)
     out_dir = Path(args.out)
-    for folder in ("detection", "fusion"):
-        (out_dir / folder).mkdir(parents=True, exist_ok=True)
-    print(run_ablation(Path(args.shards), out_dir, args.preset, list(args.budget)).read_text())
+    out_dir.mkdir(parents=True, exist_ok=True)
+    methods = args.methods.split(",") if args.methods else None
+    report = run_ablation(Path(args.shards), out_dir, args.preset, budget, list(args.settings),
+                          methods, args.seeds)  # fmt: skip
+    print(report.read_text())
     return 0

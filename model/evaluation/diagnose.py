@@ -35,15 +35,16 @@ from tqdm import tqdm
 
 from model.data.collate import collate
 from model.data.rows import read_frames
+from model.data.samples import whole_frame_sample
 from model.flags import add_checkpoint_flag, add_split_flags, split_shard_files
 from model.metrics.detections import ScoredLabels
 from model.metrics.kitti_ap import evaluate_kitti
 from model.metrics.rotated_iou import iou_3d
+from model.network.stereo_net import INPUT_MULTIPLE
 from model.prediction.predict import (
     Detections,
     frame_results,
     load_trained_network,
-    whole_frame_sample,
 )
 from pipeline.geometry.boxes3d import bottom_centers, wrap_angle
 from pipeline.geometry.uvd import pairwise_iou
@@ -119,7 +120,7 @@ def diagnose(
     tally = _Tally()
     rows = list(read_frames(footers))[:max_frames]
     for row, truth in tqdm(rows, unit="frame", disable=not sys.stderr.isatty()):
-        batch = collate([whole_frame_sample(row, pipeline_config)])
+        batch = collate([whole_frame_sample(row, pipeline_config, INPUT_MULTIPLE)])
         calib = truth.calib
         tally.ground_truth[row.frame_id] = truth.labels
         targets = batch["objects_box"][0][batch["objects_valid"][0]]

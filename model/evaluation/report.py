@@ -38,7 +38,13 @@ from model.metrics.depth import (
 from model.metrics.detections import read_results
 from model.metrics.disparity import disparity_metrics
 from model.metrics.kitti_ap import evaluate_kitti
-from model.prediction.predict import DENSE_TRUTH_FOLDER, predict, read_frames_index
+from model.prediction.predict import (
+    DENSE_TRUTH_FOLDER,
+    NETWORK_RESULTS_FOLDER,
+    RESULTS_FOLDER,
+    predict,
+    read_frames_index,
+)
 from pipeline.io.labels import read_labels
 from pipeline.io.png import decode_disparity_png
 from pipeline.io.refs import VKITTI2
@@ -46,6 +52,9 @@ from pipeline.io.shards import list_shards
 
 REPORT_NAME = "report.md"
 METRICS_NAME = "metrics.json"
+#: The two result rows of one checkpoint (result_rows).
+NETWORK_ROW = "network"
+FITS_ROW = "network + fits"
 MODERATE = 1
 DEPTH_COLUMNS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3")
 #: The ground truths a depth table can use: LiDAR (gt_disparity/), dense (gt_dense_disparity/).
@@ -100,8 +109,9 @@ def score_predictions(pred_dir: Path, calibrations: dict[str, tuple[float, float
             band_truth.add(kind)
             band_depth.append(depth_metrics_from_disparity(band, pred, fu, baseline))
             band_disparity.append(disparity_metrics(band, pred))
-    det_frames = {p.stem: read_results(p) for p in sorted((pred_dir / "data").glob("*.txt"))}
-    detection = evaluate_kitti(gt_frames, det_frames, classes=tuple(classes))
+    detection = _detection_scores(pred_dir / RESULTS_FOLDER, gt_frames, classes)
+    own = pred_dir / NETWORK_RESULTS_FOLDER
+    detection_network = _detection_scores(own, gt_frames, classes) if own.is_dir() else None
     boundary = None
     if band_depth:
         boundary = {"frames": len(band_depth), "truth": " and ".join(sorted(band_truth)),
@@ -117,7 +127,14 @@ def score_predictions(pred_dir: Path, calibrations: dict[str, tuple[float, float
         "disparity": mean_metrics(disparity),
         "boundary": boundary,
         "detection": detection,
+        "detection_network": detection_network,
     }
+
+
+def _detection_scores(results: Path, gt_frames: dict, classes: Sequence[str]) -> dict[str, Any]:
+    """KITTI AP of a folder of result files against the frames' labels."""
+    det_frames = {p.stem: read_results(p) for p in sorted(results.glob("*.txt"))}
+    return evaluate_kitti(gt_frames, det_frames, classes=tuple(classes))
 
 
 def dense_depth_scores(pred_dir: Path, calibrations: dict[str, tuple[float, float]],
@@ -201,15 +218,28 @@ def vkitti2_table(rows: dict[str, dict[str, Any]]) -> list[str]:
     return lines
 
 
+def result_rows(scores: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """A method's detection scores by output: "network" (the header's own boxes) and, where the
+    prediction fitted them to the estimated disparity, "network + fits"."""
+    own = scores.get("detection_network")
+    if own is None:  # a run scored before both outputs were written
+        return {"as predicted": scores["detection"]}
+    rows = {NETWORK_ROW: own}
+    if scores.get("fits", True):
+        rows[FITS_ROW] = scores["detection"]
+    return rows
+
+
 def detection_table(rows: dict[str, dict[str, Any]]) -> list[str]:
-    """Markdown table: AP 2D / BEV / 3D (moderate) per method and class (and IoU), AP40 (AP11)."""
-    lines = ["| method | class | AP 2D | AP BEV | AP 3D | AOS |", "|" + " --- |" * 6]
+    """Markdown table: AP 2D / BEV / 3D (moderate) per method, output (the network's own boxes,
+    and with the disparity fits) and class (and IoU), AP40 (AP11)."""
+    lines = ["| method | output | class | AP 2D | AP BEV | AP 3D | AOS |", "|" + " --- |" * 7]
     for name, scores in rows.items():
-        detection = scores["detection"]
-        for cls in detection:
-            cells = [f"{_ap(detection, cls, m)} ({_ap(detection, cls, m, 'AP11')})"
-                     for m in ("2d", "bev", "3d", "aos")]  # fmt: skip
-            lines.append(f"| {name} | {cls} | " + " | ".join(cells) + " |")
+        for output, detection in result_rows(scores).items():
+            for cls in detection:
+                cells = [f"{_ap(detection, cls, m)} ({_ap(detection, cls, m, 'AP11')})"
+                         for m in ("2d", "bev", "3d", "aos")]  # fmt: skip
+                lines.append(f"| {name} | {output} | {cls} | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -252,6 +282,7 @@ def evaluate_checkpoint(checkpoint: Path, shards: Path, out_dir: Path, split: st
     calibrations = {frame: (r["fu"], r["baseline"]) for frame, r in records.items()}
     scores = score_predictions(out_dir, calibrations, classes)
     scores["classes"] = classes
+    scores["fits"] = index["fits"]
     vkitti2_frames = [frame for frame, r in records.items() if r["dataset"] == VKITTI2]
     if vkitti2_frames:
         scores["vkitti2"] = dense_depth_scores(out_dir, calibrations, vkitti2_frames)

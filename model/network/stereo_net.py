@@ -300,6 +300,7 @@ class StereoObjectMatchingNet(nn.Module):
             else None
         )
         self.stereo_frozen = False
+        self.stereo_running_statistics = False
         self._init_weights()
 
     def freeze_stereo(self) -> None:
@@ -311,12 +312,26 @@ class StereoObjectMatchingNet(nn.Module):
             getattr(self, name).requires_grad_(False)
         self.train(self.training)
 
+    def keep_stereo_running_statistics(self) -> None:
+        """Batch norm of the stereo network normalises with its running statistics, and keeps
+        them, while its weights still train (TrainConfig.batch_norm "running"): the joint stage
+        then changes the features the detector heads were warmed up on only through the weights,
+        not through the statistics of a batch of two crops."""
+        self.stereo_running_statistics = True
+        self.train(self.training)
+
     def train(self, mode: bool = True) -> StereoObjectMatchingNet:
-        """nn.Module.train, keeping a frozen stereo network in eval mode."""
+        """nn.Module.train, keeping a frozen stereo network in eval mode, and the batch norms of
+        a stereo network on running statistics in eval mode."""
         super().train(mode)
         if self.stereo_frozen:
             for name in STEREO_MODULES:
                 getattr(self, name).eval()
+        elif self.stereo_running_statistics:
+            for name in STEREO_MODULES:
+                for module in getattr(self, name).modules():
+                    if isinstance(module, nn.modules.batchnorm._BatchNorm):
+                        module.eval()
         return self
 
     def _init_weights(self) -> None:
@@ -420,6 +435,8 @@ class StereoObjectMatchingNet(nn.Module):
         guide = outputs["disparity"] if roi_disparity is None else roi_disparity
         samples = roi_select(source, guide.detach(), rois, self.config,
                              self.pipeline_config.grid)  # fmt: skip
+        if len(samples.mask):  # the share of RoI voxels whose gradient reaches the volume
+            outputs["roi_kept_share"] = samples.mask.detach().mean()
         outputs["rois"] = rois
         camera = roi_camera(batch["P2"], batch["P3"], [len(r) for r in rois])
         outputs.update(self.header(samples, torch.cat(rois), camera.to(source.device)))

@@ -27,6 +27,7 @@ import numpy as np
 from model.prediction.object_depth import inner_boxes
 from pipeline.geometry.boxes3d import box_corners, clip_boxes_2d, projected_boxes_2d
 from pipeline.geometry.calibration import Calibration
+from pipeline.io.png import MIN_STORABLE_DISPARITY
 
 #: Candidate yaws over [0, pi): a footprint turned by pi is the same rectangle.
 YAW_STEPS = 36
@@ -106,11 +107,12 @@ def pixel_points(
     disparity: np.ndarray, pixel_range: np.ndarray, calib: Calibration
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """disparity (H, W) px (0 = none), pixel_range (4,) int [c1, r1, c2, r2) -> the range's
-    pixels with a disparity (an even subsample of MAX_POINTS beyond): (P, 3) float64 rect m,
-    (P, 3) float64 (u, v, d) px (pixel centres at integer u, v)."""
+    pixels with a disparity a KITTI PNG can store (an even subsample of MAX_POINTS beyond):
+    (P, 3) float64 rect m, (P, 3) float64 (u, v, d) px (pixel centres at integer u, v). Smaller
+    positive estimates (an untrained network's) would put P2's and P3's rays parallel."""
     c1, r1, c2, r2 = (int(v) for v in pixel_range)
     values = disparity[r1:r2, c1:c2]
-    rows, cols = np.nonzero(values > 0)
+    rows, cols = np.nonzero(values >= MIN_STORABLE_DISPARITY)
     if rows.size > MAX_POINTS:
         keep = np.linspace(0, rows.size - 1, MAX_POINTS).astype(np.int64)
         rows, cols = rows[keep], cols[keep]

@@ -11,6 +11,8 @@ For every frame of the chosen shards, in OUT:
   fitted to the estimated disparity (model.prediction.footprint_fit) and NMS again (location at the
   bottom-face centre,
   2D box from the projected corners clipped to the image, alpha = rotation_y - atan2(x, z));
+- data_network/<frame>.txt: the same lines of the network's own output, the header's boxes with
+  no fit to the estimated disparity (network_output_only), from the same forward pass;
 - gt_label_2/<frame>.txt and gt_disparity/<frame>.png: the shards' labels and LiDAR disparity, and
   gt_dense_disparity/<frame>.png the dense ground truth where the shards hold one (synthetic
   frames, Scene Flow, Virtual KITTI 2), so that `python -m model score` can score the run from
@@ -40,13 +42,14 @@ from model.data.batch import to_device
 from model.data.collate import collate
 from model.data.dataset import check_shards
 from model.data.rows import FrameRow, read_frames
-from model.data.samples import make_sample
+from model.data.samples import whole_frame_sample
 from model.flags import add_checkpoint_flag, add_split_flags, split_shard_files
 from model.network.stereo_net import INPUT_MULTIPLE, StereoObjectMatchingNet
 from model.prediction.footprint_fit import fit_box
 from model.prediction.object_depth import centre_disparity, inner_boxes, surface_disparity
 from model.prediction.postprocess import select_detections, selected_rows
 from model.training.checkpoint import load_checkpoint
+from model.training.precision import autocast, prediction_precision
 from pipeline.config import PipelineConfig
 from pipeline.geometry.boxes3d import (
     alpha_from_rotation_y,
@@ -59,12 +62,16 @@ from pipeline.geometry.boxes3d import (
 )
 from pipeline.geometry.calibration import Calibration
 from pipeline.io.labels import ObjectLabels
-from pipeline.io.png import MAX_STORABLE_DISPARITY, encode_disparity_png
+from pipeline.io.png import MAX_STORABLE_DISPARITY, MIN_STORABLE_DISPARITY, encode_disparity_png
 from pipeline.io.shards import atomic_write_bytes, read_shard_footers
 
 #: The run's index of frames (the module docstring) and the folder of its left images.
 FRAMES_INDEX = "frames.json"
 LEFT_FOLDER = "left"
+#: The result files: of the configured post-processing ("network + fits" where the fits are on),
+#: and of the network's own output (network_output_only), from the same forward pass.
+RESULTS_FOLDER = "data"
+NETWORK_RESULTS_FOLDER = "data_network"
 #: Frames whose left image is kept for the figures, the first in file order.
 FIGURE_FRAMES = 4
 #: Detections below this header score are not written (the KITTI evaluation sweeps scores itself).
@@ -99,9 +106,17 @@ def _rows(detections: Detections, rows: np.ndarray) -> Detections:
 def _result_rows(
     detections: Detections, calib: Calibration
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Detections -> the rows (M,) int64 that become result objects (score >= MIN_SCORE, d > 0,
-    every corner in front of the camera), their locations (M, 3) and corners (M, 8, 3) rect m."""
-    keep = (detections.score >= MIN_SCORE) & (detections.center_uvd[:, 2] > 0)
+    """Detections -> the rows (M,) int64 that become result objects (score >= MIN_SCORE, d at
+    least the smallest storable disparity, a finite centre and a finite positive size, every
+    corner in front of the camera), their locations (M, 3) and corners (M, 8, 3) rect m. An
+    untrained header's boxes can overflow, or lie so far that the rays of P2 and P3 are parallel
+    in float64."""
+    finite = np.isfinite(detections.center_uvd).all(axis=1) & np.isfinite(detections.size).all(
+        axis=1
+    )
+    near_enough = detections.center_uvd[:, 2] >= MIN_STORABLE_DISPARITY
+    keep = (detections.score >= MIN_SCORE) & near_enough & finite
+    keep &= (detections.size > 0).all(axis=1) & np.isfinite(detections.rotation_y)
     rows = np.flatnonzero(keep)
     location, corners = detection_corners(_rows(detections, rows), calib)
     in_front = corners[..., 2].min(axis=1) > 0
@@ -197,13 +212,6 @@ def frame_results(
     return select_detections(labels, scores, network)
 
 
-def whole_frame_sample(row: FrameRow, pipeline_config: PipelineConfig) -> dict[str, Any]:
-    """A frame's sample for prediction: the whole image, padded right and below to a multiple of
-    INPUT_MULTIPLE px (model.data.samples' padding)."""
-    size = tuple(-(-n // INPUT_MULTIPLE) * INPUT_MULTIPLE for n in (row.height, row.width))
-    return make_sample(row, pipeline_config, (0, 0), size, str(row.frame_id))
-
-
 @dataclass(frozen=True)
 class TrainedNetwork:
     """A checkpoint's network in eval mode, with its configuration over the prediction settings
@@ -242,21 +250,25 @@ def predict(
     network, config, pipeline_config = trained.network, trained.config, trained.pipeline_config
     object_types = sorted({t.object_type for t in pipeline_config.anchors.templates})
     object_type = pipeline_config.anchors.templates[0].object_type
+    own = network_output_only(config.network)
+    device = torch.device("cpu")
+    precision = prediction_precision(config.prediction_precision, device)
     frames = 0
     records: dict[str, dict[str, Any]] = {}
     rows = list(read_frames(footers))  # each row group read once
     for row, truth in tqdm(rows, unit="frame", disable=not sys.stderr.isatty()):
-        sample = whole_frame_sample(row, pipeline_config)
+        sample = whole_frame_sample(row, pipeline_config, INPUT_MULTIPLE)
         records[row.frame_id] = _frame_record(row, truth.calib)
         if frames < FIGURE_FRAMES:
             atomic_write_bytes(out_dir / LEFT_FOLDER / f"{row.frame_id}.png", row.left_png)
-        outputs = network(to_device(collate([sample]), torch.device("cpu")))
+        with autocast(device, precision):
+            outputs = network(to_device(collate([sample]), device))
         disparity = outputs["disparity"][0, : row.height, : row.width].float().numpy()
         disparity = np.clip(disparity, 0, MAX_STORABLE_DISPARITY)
         name = row.frame_id
         atomic_write_bytes(out_dir / "disparity" / f"{name}.png", encode_disparity_png(disparity))
         calib = truth.calib
-        text = ""
+        text = network_text = ""
         if "header_center" in outputs:
             detections = Detections(
                 outputs["header_center"].float().numpy().astype(np.float64),
@@ -268,7 +280,10 @@ def predict(
                 detections, disparity, calib, object_type, config.network
             )
             text = labels.to_text(scores)
-        atomic_write_bytes(out_dir / "data" / f"{name}.txt", text.encode())
+            labels, scores = frame_results(detections, disparity, calib, object_type, own)
+            network_text = labels.to_text(scores)
+        atomic_write_bytes(out_dir / RESULTS_FOLDER / f"{name}.txt", text.encode())
+        atomic_write_bytes(out_dir / NETWORK_RESULTS_FOLDER / f"{name}.txt", network_text.encode())
         gt = truth.labels.to_text()
         atomic_write_bytes(out_dir / "gt_label_2" / f"{name}.txt", gt.encode())
         atomic_write_bytes(out_dir / "gt_disparity" / f"{name}.png", row.disparity_png)
@@ -276,9 +291,21 @@ def predict(
             dense = out_dir / DENSE_TRUTH_FOLDER / f"{name}.png"
             atomic_write_bytes(dense, truth.dense_png)
         frames += 1
-    index = {"object_types": object_types, "frames": records}
+    index = {"object_types": object_types, "fits": uses_fits(config.network),
+             "precision": precision, "frames": records}  # fmt: skip
     atomic_write_bytes(out_dir / FRAMES_INDEX, (json.dumps(index, indent=1) + "\n").encode())
     return frames
+
+
+def uses_fits(network: NetworkConfig) -> bool:
+    """Whether the results of data/ move the header's boxes to the estimated disparity."""
+    return network.depth_from_disparity or network.footprint_from_disparity
+
+
+def network_output_only(network: NetworkConfig) -> NetworkConfig:
+    """The prediction settings of the network's own output: the header's boxes decoded with the
+    frame's P2/P3 as the paper does, score threshold and NMS, no fit to the disparity."""
+    return dataclasses.replace(network, depth_from_disparity=False, footprint_from_disparity=False)
 
 
 def read_frames_index(pred_dir: Path) -> dict[str, Any]:

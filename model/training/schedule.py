@@ -79,12 +79,23 @@ def _paper_schedule() -> tuple[Stage, ...]:
     )  # fmt: skip
 
 
+#: The "cpu" schedule's last stage: everything trains, at the paper's fine-tuning rate.
+JOINT_STAGE_SETTINGS = (
+    "freeze_stereo=false",
+    "batch_norm=running",
+    "epochs=4",
+    "lr_stage=finetune",
+)
 #: The schedules; "cpu" is the recipe `make train` runs on the synthetic set (docs/training.md): the
-#: disparity network, then the detector heads on it held fixed (freeze_stereo: a step costs what the
-#: heads cost, and they learn on the features they will be tested on). "joint-only" trains
-#: everything at once, the paper's last stage alone. The "cpu" rates halve for each stage's last two
-#: epochs (measured, docs/results.md: 5 + 6 epochs at one rate gave held-out EPE 1.27 px and Car
-#: AP40 @0.5 BEV 12.5; 7 + 8 with the halving 1.17 px and 24.7, in 23.5 min of training here).
+#: disparity network; then a warm-up of the detector heads on it held fixed (freeze_stereo: a step
+#: costs what the heads cost, and heads trained from scratch next to a moving stereo network learn
+#: from RoIs that RoISelect empties); then the paper's last stage, the whole network jointly with
+#: L_disp + L_rpn + 2 L_header at the fine-tuning rate, so that the detection losses reach the
+#: disparity. Its batch norms keep their running statistics (batch_norm=running): the heads were
+#: warmed up on them, and two 128 x 256 crops make noisy batch statistics. "joint-only" trains
+#: everything at once from scratch, the paper's last stage alone. The "cpu" rates of the first two
+#: stages halve for their last two epochs (measured, docs/results.md: 5 + 6 epochs at one rate
+#: gave held-out EPE 1.27 px and Car AP40 @0.5 BEV 12.5; 7 + 8 with the halving 1.17 px and 24.7).
 SCHEDULES: dict[str, tuple[Stage, ...]] = {
     "cpu": (
         Stage(
@@ -95,6 +106,7 @@ SCHEDULES: dict[str, tuple[Stage, ...]] = {
             "detector",
             ("freeze_stereo=true", "epochs=8", "lr_decay_epochs=[6]", "lr_stage=pretrain"),
         ),
+        Stage("joint", JOINT_STAGE_SETTINGS),
     ),
     "joint-only": (Stage("joint", ()),),
     "paper": _paper_schedule(),

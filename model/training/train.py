@@ -45,10 +45,12 @@ from model.training.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
+from model.training.gradients import PROBE_BATCHES, loss_gradient_norms
 from model.training.losses import compute_losses
 from model.training.plots import plot_loss_curve
-from model.training.validate import endpoint_error
-from pipeline.io.shards import list_shards
+from model.training.precision import autocast, training_precision
+from model.training.validate import BAND_EPE, WHOLE_EPE, held_out_errors
+from pipeline.io.shards import list_shards, read_shard_footers
 
 log = logging.getLogger("model.training.train")
 METRICS_NAME = "metrics.jsonl"
@@ -114,6 +116,7 @@ class Trainer:
             if torch.cuda.is_available()
             else torch.device("cpu")
         )
+        self.precision = training_precision(config.precision, self.device)
         train_files = list_shards(shards, TRAIN_SPLITS)
         if not train_files:
             raise FileNotFoundError(f"no training shards under {shards}/{{train,training}}/")
@@ -131,6 +134,8 @@ class Trainer:
         self.network = network.to(self.device)
         if config.freeze_stereo:
             self.network.freeze_stereo()
+        elif config.batch_norm == "running":
+            self.network.keep_stereo_running_statistics()
         self.model: torch.nn.Module = self.network
         if place.world_size > 1:
             self.model = torch.nn.parallel.DistributedDataParallel(
@@ -151,9 +156,7 @@ class Trainer:
         """Forward, losses, backward and an optimizer step on one batch; returns the losses."""
         self.model.train()
         batch = to_device(batch, self.device)
-        with torch.autocast(
-            device_type=self.device.type, dtype=torch.bfloat16, enabled=self.device.type == "cuda"
-        ):
+        with autocast(self.device, self.precision):
             outputs = self.model(batch)
             losses = compute_losses(outputs, batch, self.config)
         self.optimizer.zero_grad(set_to_none=True)
@@ -249,12 +252,15 @@ def _keep_metrics_until(path: Path, step: int) -> None:
     path.write_text("".join(line + "\n" for line in lines))
 
 
-def validation_error(trainer: Trainer) -> float | None:
-    """Disparity end-point error of the network on the held-out frames, px (None if none)."""
+def validation_errors(trainer: Trainer) -> dict[str, Any] | None:
+    """held_out_errors of the network on the first val_frames held-out frames (None if none)."""
     if not trainer.val_files:
         return None
-    dataset = ShardDataset(trainer.val_files, trainer.config, train=False)
-    return endpoint_error(trainer.network, dataset, trainer.device, trainer.config.val_frames)
+    pipeline_config = trainer.dataset.pipeline_config
+    classes = sorted({t.object_type for t in pipeline_config.anchors.templates})
+    footers = read_shard_footers(trainer.val_files)
+    return held_out_errors(trainer.network, footers, pipeline_config, trainer.device,
+                           trainer.config.val_frames, classes)  # fmt: skip
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -304,25 +310,50 @@ def run(args: argparse.Namespace) -> int:
     if place.is_main:
         previous = out_dir / SUMMARY_NAME
         if args.resume and previous.is_file():
-            before = json.loads(previous.read_text()).get("val_epe_px_before")
+            before = json.loads(previous.read_text()).get("held_out_before")
         elif not args.resume:
-            before = validation_error(trainer)
+            before = validation_errors(trainer)
+    probe = None
+    if place.is_main and not args.resume and joint_with_detection(config):
+        trainer.dataset.set_epoch(0)
+        batches = itertools.islice(iter(trainer.loader), PROBE_BATCHES)
+        probe = loss_gradient_norms(trainer.network, config, batches, trainer.device)
     start = time.perf_counter()
     steps = trainer.fit(args.max_steps)
     seconds = time.perf_counter() - start
     if place.is_main:
-        after = validation_error(trainer)
+        after = validation_errors(trainer)
         summary = {"preset": config.preset, "steps": steps, "train_seconds": seconds,
-                   "init_checkpoint": args.init, "val_epe_px_before": before,
-                   "val_epe_px_after": after,
+                   "init_checkpoint": args.init, "freeze_stereo": config.freeze_stereo,
+                   "batch_norm": config.batch_norm, "precision": trainer.precision,
+                   "held_out_before": before, "held_out_after": after,
+                   "gradients_at_start": probe,
+                   "val_epe_px_before": _whole(before), "val_epe_px_after": _whole(after),
                    "config": config.to_dict()}  # fmt: skip
         (out_dir / SUMMARY_NAME).write_text(json.dumps(summary, indent=2) + "\n")
         plot_loss_curve(out_dir / METRICS_NAME, out_dir / "loss_curve.png")
-        print(f"trained {steps} steps in {seconds:.0f} s; held-out disparity EPE "
-              f"{_px(before)} -> {_px(after)}; wrote {out_dir}")  # fmt: skip
+        whole = f"{_px(_whole(before))} -> {_px(_whole(after))}"
+        band = f"{_px(_band(before))} -> {_px(_band(after))}"
+        print(f"trained {steps} steps in {seconds:.0f} s ({trainer.precision}); held-out "
+              f"disparity EPE {whole}, in the band around the objects {band}; "
+              f"wrote {out_dir}")  # fmt: skip
     if place.world_size > 1:
         dist.destroy_process_group()
     return 0
+
+
+def joint_with_detection(config: TrainConfig) -> bool:
+    """Whether a run trains the stereo network with a detector on it: where the detection
+    losses can reach the disparity (and gradients.loss_gradient_norms measures how much)."""
+    return not config.freeze_stereo and config.network.detection != "none"
+
+
+def _whole(errors: dict[str, Any] | None) -> float | None:
+    return None if errors is None else errors[WHOLE_EPE]
+
+
+def _band(errors: dict[str, Any] | None) -> float | None:
+    return None if errors is None else errors[BAND_EPE]
 
 
 def _px(value: float | None) -> str:
