@@ -20,12 +20,13 @@ RUN_FLAGS := $(if $(DATA),--data $(DATA),--synthetic-frames $(SYNTH_FRAMES)) \
              $(if $(WORKERS),--workers $(WORKERS)) --executor $(EXECUTOR) \
              $(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS))
 
-.PHONY: help setup stages stats anchor-sweep inspect train train-paper predict eval eval-vkitti2 diagnose ablation test lint format bench bench-peers bench-loader bench-train clean FORCE
+.PHONY: help setup stages stats report anchor-sweep inspect train train-paper predict eval eval-vkitti2 diagnose ablation test lint format bench bench-peers bench-loader bench-train clean FORCE
 
 help:
 	@echo "make stages [DATA=kitti_root] [OUT=out]   build training shards (synthetic set without DATA)"
 	@echo "    [SOURCE=kitti-object|kitti-raw|sceneflow|vkitti2] [SPLIT='list_or_name ...']"
 	@echo "make stats [SHARDS=out/shards]           anchor coverage table, stats.json and plots"
+	@echo "make report [OUT=out]                    the shard set as a static HTML site, OUT/report/index.html"
 	@echo "make anchor-sweep [DATA=kitti_root]      candidate anchor designs against recall (synthetic set without DATA)"
 	@echo "make inspect FRAME=000123                pictures of one frame from its shard row"
 	@echo "make train [SHARDS=...] [PRESET=tiny|full] [SCHEDULE=cpu] [ARGS='key=value ...']"
@@ -38,6 +39,7 @@ help:
 	@echo "make diagnose [CKPT=...] [SHARDS=...] [DIAGNOSE_FRAMES=N]  proposal recall, header and disparity oracles, AP"
 	@echo "make ablation [ABLATION_BUDGET=epochs=8] the paper's ablation tables, one training a row"
 	@echo "make test                                 lint, format check and the test suite"
+	@echo "make test-browser                         the reports checked in headless Chromium"
 	@echo "make bench                                speed, scaling, memory, scale projection and peers"
 	@echo "make bench-peers                          ours beside disparity-only scripts, same frames"
 	@echo "make bench-loader                         training loader samples/s, proposal work"
@@ -53,6 +55,10 @@ stages: setup
 
 stats: setup
 	$(PY) -m pipeline stats --shards $(SHARDS) --out $(OUT)/stats
+
+# The shard set's site; an evaluation of these shards (EVAL_OUT) adds its figures to frame pages.
+report: setup
+	$(PY) -m pipeline report $(OUT) $(if $(wildcard $(EVAL_OUT)/metrics.json),--eval $(EVAL_OUT))
 
 # Label stages only (no LiDAR); without DATA on the synthetic set `make stages` generates.
 anchor-sweep: setup
@@ -135,7 +141,7 @@ predict: setup $(RECIPE_SHARDS_PREREQ)
 # Without CKPT, evaluate the model `make train` trains (training it first if needed).
 eval: setup $(RECIPE_SHARDS_PREREQ) $(if $(filter $(TRAIN_OUT)/checkpoint.pt,$(CKPT)),$(TRAIN_OUT)/checkpoint.pt)
 	$(PY) -m model eval --ckpt $(CKPT) --shards $(MODEL_SHARDS) --split $(SPLIT) --out $(EVAL_OUT) \
-	    $(EVAL_ARGS)
+	    --diagnose $(DIAGNOSE_OUT)/diagnose.json $(EVAL_ARGS)
 
 # make eval-vkitti2: the paper's Virtual KITTI 2 evaluation (no fine-tuning) of CKPT, default the
 # train-paper model, on VKITTI2's VKITTI2_SPLIT variation (the synthetic layout without VKITTI2),
@@ -161,7 +167,7 @@ DIAGNOSE_FRAMES ?=
 diagnose: setup $(RECIPE_SHARDS_PREREQ) $(if $(filter $(TRAIN_OUT)/checkpoint.pt,$(CKPT)),$(TRAIN_OUT)/checkpoint.pt)
 	$(PY) -m model diagnose --ckpt $(CKPT) --shards $(MODEL_SHARDS) --split $(SPLIT) \
 	    --json $(DIAGNOSE_OUT)/diagnose.json $(if $(DIAGNOSE_FRAMES),--frames $(DIAGNOSE_FRAMES)) \
-	    $(EVAL_ARGS)
+	    --page $(EVAL_OUT) $(EVAL_ARGS)
 
 $(TRAIN_OUT)/checkpoint.pt:
 	$(MAKE) train
@@ -187,10 +193,14 @@ format: setup
 test: lint
 	$(PY) -m pytest
 
+test-browser: setup
+	$(PY) -m pytest -q tests/test_report.py
+
 bench: setup
 	$(PY) scripts/bench.py --json bench.json
 	$(PY) scripts/bench_peers.py --json bench_peers.json
 	$(PY) scripts/bench_labels.py
+	$(PY) scripts/bench_report.py --json bench_report.json
 
 bench-peers: setup
 	$(PY) scripts/bench_peers.py --json bench_peers.json

@@ -1,4 +1,5 @@
-"""The command line: `python -m pipeline {run,synth,stats,inspect,anchors} ...` (--help of each).
+"""The command line: `python -m pipeline {run,synth,stats,inspect,report,anchors} ...` (--help of
+each).
 
 `run` exits with one of the EXIT_* statuses below, listed for users in EXIT_STATUSES (shown by
 `run --help`): a stage's bug (4) is never mistaken for bad data (3) or a full disk (5).
@@ -25,6 +26,7 @@ from pipeline.io.errors import InputError
 from pipeline.io.kitti import discover_frames
 from pipeline.io.manifest import ERRORS_NAME, QUARANTINE_NAME, RunLockError
 from pipeline.io.refs import KITTI_OBJECT
+from pipeline.report.settings import ReportConfig
 from pipeline.sources import add_source_arguments, record_selection, source_frames, source_report
 
 log = logging.getLogger("pipeline")
@@ -146,6 +148,16 @@ def command_inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+def command_report(args: argparse.Namespace) -> int:
+    from pipeline.report.settings import ReportConfig
+    from pipeline.report.site import write_report
+
+    settings = ReportConfig(frames_per_page=args.frames_per_page, detail_frames=args.detail_frames)
+    index = write_report(Path(args.out), settings, [Path(p) for p in args.eval or ()])
+    print(f"wrote {index}: open it in a browser (file://{index.resolve()})")
+    return 0
+
+
 def command_anchors(args: argparse.Namespace) -> int:
     from pipeline.anchor_sweep import (
         DEFAULT_NAME,
@@ -252,6 +264,22 @@ def build_parser() -> argparse.ArgumentParser:
     inspect.add_argument("--object", type=int, help="label row for the occupancy picture")
     inspect.add_argument("--out", default="inspect", help="folder for the PNGs")
     inspect.set_defaults(handler=command_inspect)
+
+    report = commands.add_parser("report", help="the shard set as a static HTML site, OUT/report/")
+    report.add_argument("out", help="output folder of a run (OUT, with OUT/shards)")
+    report.add_argument(
+        "--eval",
+        action="append",
+        help="repeatable: a `make eval` folder; its figures of these shards join the frame pages",
+    )
+    report.add_argument("--frames-per-page", type=int, default=ReportConfig.frames_per_page)
+    report.add_argument(
+        "--detail-frames",
+        type=int,
+        default=ReportConfig.detail_frames,
+        help="frames, first in the gallery, whose pages get the bird's-eye and occupancy pictures",
+    )
+    report.set_defaults(handler=command_report)
 
     anchors = commands.add_parser("anchors", help="anchor design tools")
     anchor_commands = anchors.add_subparsers(dest="anchors_command", required=True)

@@ -138,8 +138,8 @@ def occupancy_picture(row: dict[str, Any], resolution: int, index: int, path: Pa
     plt.close(figure)
 
 
-def _default_object(row: dict[str, Any]) -> int | None:
-    """The in-volume object with the most LiDAR pixels, if any."""
+def densest_object(row: dict[str, Any]) -> int | None:
+    """The index of the in-volume object with the most LiDAR pixels in its occupancy RoI, if any."""
     candidates = [
         (obj.get("occupancy_points") or 0, n)
         for n, obj in enumerate(row["objects"])
@@ -173,7 +173,7 @@ def write_inspection(
     bev = Path(f"{stem}_bev.png")
     birds_eye(row, disparity, bev)
     written.append(bev)
-    index = _default_object(row) if object_index is None else object_index
+    index = densest_object(row) if object_index is None else object_index
     if index is not None and row["objects"][index].get("occupancy") is not None:
         size = resolution or round(len(row["objects"][index]["disparity_roi"]) ** 0.5)
         path = Path(f"{stem}_occupancy.png")

@@ -52,3 +52,23 @@ def synthetic_shards(synthetic_kitti: Path, tmp_path_factory) -> Path:
     config = PipelineConfig(shards=ShardConfig(frames_per_shard=2, row_group_frames=1))
     run_pipeline(discover_frames(synthetic_kitti), out, config, RunOptions(workers=1))
     return out / "shards"
+
+
+@pytest.fixture(scope="session")
+def evaluated_model(synthetic_shards: Path, tmp_path_factory) -> dict:
+    """A one-step tiny model of the synthetic shards, evaluated on their val split (`make eval`'s
+    evaluate_checkpoint): {"run": training folder, "eval": evaluation folder, "scores": ...}."""
+    import torch
+
+    from model.config import TINY, with_overrides
+    from model.evaluation.report import evaluate_checkpoint
+    from model.training.train import Distributed, Trainer
+    from tests.test_train import FAST
+
+    torch.set_num_threads(2)
+    root = tmp_path_factory.mktemp("evaluated_model")
+    run = root / "run"
+    run.mkdir()
+    Trainer(with_overrides(TINY, FAST), synthetic_shards, run, Distributed()).fit(1, False)
+    scores = evaluate_checkpoint(run / "checkpoint.pt", synthetic_shards, root / "eval")
+    return {"run": run, "eval": root / "eval", "scores": scores}

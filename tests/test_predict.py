@@ -41,16 +41,18 @@ def test_result_lines_recover_a_labelled_object(synthetic_shards: Path) -> None:
     np.testing.assert_allclose(again.score, [0.9])
 
 
-def test_eval_writes_kitti_files_and_a_report(synthetic_shards: Path, tmp_path: Path) -> None:
-    torch.set_num_threads(2)
-    run = tmp_path / "run"
-    run.mkdir()
-    Trainer(with_overrides(TINY, FAST), synthetic_shards, run, Distributed()).fit(1, False)
-    scores = evaluate_checkpoint(run / "checkpoint.pt", synthetic_shards, tmp_path / "eval")
-    frames = sorted(p.stem for p in (tmp_path / "eval" / "gt_label_2").glob("*.txt"))
+def test_eval_writes_kitti_files_and_a_report(
+    evaluated_model: dict, synthetic_shards: Path, tmp_path: Path
+) -> None:
+    run, eval_dir, scores = (
+        evaluated_model["run"],
+        evaluated_model["eval"],
+        evaluated_model["scores"],
+    )
+    frames = sorted(p.stem for p in (eval_dir / "gt_label_2").glob("*.txt"))
     assert scores["frames"] == len(frames) > 0
     for folder, suffix in (("data", ".txt"), ("disparity", ".png"), ("gt_disparity", ".png")):
-        assert sorted(p.stem for p in (tmp_path / "eval" / folder).glob(f"*{suffix}")) == frames
+        assert sorted(p.stem for p in (eval_dir / folder).glob(f"*{suffix}")) == frames
     assert np.isfinite(scores["depth"]["rmse"]) and scores["disparity"]["epe"] > 0
     assert set(scores["detection"]) >= {"Car"}
     report = write_report(tmp_path, "test", {"one step": scores}).read_text()

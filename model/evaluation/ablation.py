@@ -12,9 +12,11 @@ import argparse
 from collections.abc import Sequence
 from pathlib import Path
 
+from model.evaluation.page import write_ablation_page
 from model.evaluation.report import evaluate_checkpoint, write_report
 from model.flags import add_shards_flag
 from model.training.train import main as train_main
+from pipeline.report.html import table
 
 #: (method, switches) of the paper's Table "detection modules and RoI sampling".
 DETECTION_ROWS = (
@@ -71,6 +73,16 @@ def run_ablation(shards: Path, out_dir: Path, preset: str, budget: Sequence[str]
     second = write_report(out_dir / "fusion", "Ablation: input volume and fusion type",
                           fusion, notes)  # fmt: skip
     summary = ["# Ablation summary", "", *notes, "", *summary_table(scores), ""]
+    html_summary = table(SUMMARY_HEADERS, summary_rows(scores), caption="Summary")
+    write_ablation_page(
+        out_dir,
+        [
+            ("Detection modules and RoI sampling", detection),
+            ("Input volume and fusion type", fusion),
+        ],
+        html_summary,
+        notes,
+    )
     path = out_dir / "report.md"
     path.write_text("\n".join(summary) + "\n" + first.read_text() + "\n" + second.read_text())
     return path
@@ -80,19 +92,28 @@ def _cell(value: float | None, pattern: str) -> str:
     return "-" if value is None else pattern.format(value)
 
 
-def summary_table(scores: dict[str, dict]) -> list[str]:
-    """Markdown: per method its disparity EPE (whole image, and in the band around object
-    outlines where the paper says detection helps) next to its Car AP40 (moderate) at IoU 0.5."""
-    lines = ["| method | EPE px | boundary EPE px | AP 2D @0.5 | AP BEV @0.5 | AP 3D @0.5 |",
-             "|" + " --- |" * 6]  # fmt: skip
+#: The summary's columns: disparity EPE (whole image, and in the band around object outlines where
+#: the paper says detection helps) next to Car AP40 (moderate) at IoU 0.5.
+SUMMARY_HEADERS = ("method", "EPE px", "boundary EPE px", "AP 2D @0.5", "AP BEV @0.5",
+                   "AP 3D @0.5")  # fmt: skip
+
+
+def summary_rows(scores: dict[str, dict]) -> list[tuple[str, ...]]:
+    """One row of SUMMARY_HEADERS per method."""
+    rows = []
     for name, row in scores.items():
         boundary = (row.get("boundary") or {}).get("disparity", {}).get("epe")
         car = row["detection"].get("Car@0.5", {})
         aps = [car.get(m, {}).get("AP40", [None] * 3)[1] for m in ("2d", "bev", "3d")]
-        cells = [_cell(row["disparity"]["epe"], "{:.2f}"), _cell(boundary, "{:.2f}"),
-                 *(_cell(ap, "{:.2f}") for ap in aps)]  # fmt: skip
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    return lines
+        rows.append((name, _cell(row["disparity"]["epe"], "{:.2f}"), _cell(boundary, "{:.2f}"),
+                     *(_cell(ap, "{:.2f}") for ap in aps)))  # fmt: skip
+    return rows
+
+
+def summary_table(scores: dict[str, dict]) -> list[str]:
+    """Markdown: SUMMARY_HEADERS, a row per method."""
+    lines = ["| " + " | ".join(SUMMARY_HEADERS) + " |", "|" + " --- |" * len(SUMMARY_HEADERS)]
+    return lines + ["| " + " | ".join(row) + " |" for row in summary_rows(scores)]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

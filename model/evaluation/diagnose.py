@@ -35,6 +35,8 @@ from tqdm import tqdm
 
 from model.data.collate import collate
 from model.data.rows import read_frames
+from model.evaluation.page import write_model_page
+from model.evaluation.report import METRICS_NAME
 from model.flags import add_checkpoint_flag, add_split_flags, split_shard_files
 from model.metrics.detections import ScoredLabels
 from model.metrics.kitti_ap import evaluate_kitti
@@ -222,6 +224,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_split_flags(parser)
     parser.add_argument("--json", help="also write the figures to this JSON file")
     parser.add_argument("--frames", type=int, help="diagnose only the first N frames")
+    parser.add_argument(
+        "--page", help="a `make eval` folder: redraw its HTML page with these tables (with --json)"
+    )
     parser.add_argument("overrides", nargs="*", help="settings as key=value")
 
 
@@ -232,4 +237,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(summary, indent=2) + "\n")
+        if args.page and (Path(args.page) / METRICS_NAME).is_file():
+            page = write_model_page(Path(args.page), Path(args.json))
+            print(f"wrote {page}")
     return 0

@@ -256,6 +256,8 @@ def evaluate_checkpoint(checkpoint: Path, shards: Path, out_dir: Path, split: st
     if vkitti2_frames:
         scores["vkitti2"] = dense_depth_scores(out_dir, calibrations, vkitti2_frames)
     scores["figures"] = [str(p) for p in write_figures(out_dir)]
+    # What ties the scores to their frames: the shard set's report links its frame pages here.
+    scores["shards"], scores["split"] = str(shards.resolve()), split
     (out_dir / METRICS_NAME).write_text(json.dumps(scores, indent=2, default=_jsonable) + "\n")
     return scores
 
@@ -270,10 +272,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_checkpoint_flag(parser)
     add_split_flags(parser)
     parser.add_argument("--out", required=True)
+    parser.add_argument(
+        "--diagnose", help="a `make diagnose` JSON: its tables join the HTML page when it exists"
+    )
     parser.add_argument("overrides", nargs="*", help="prediction settings as key=value")
 
 
 def run(args: argparse.Namespace) -> int:
+    from model.evaluation.page import write_model_page
+
     out_dir = Path(args.out)
     scores = evaluate_checkpoint(Path(args.ckpt), Path(args.shards), out_dir, args.split,
                                  args.overrides)  # fmt: skip
@@ -281,4 +288,7 @@ def run(args: argparse.Namespace) -> int:
     path = write_report(out_dir, f"Evaluation of {args.ckpt}", {"this model": scores},
                         figures=figures)  # fmt: skip
     print(path.read_text())
+    diagnose = Path(args.diagnose) if args.diagnose else None
+    page = write_model_page(out_dir, diagnose, f"Evaluation of {args.ckpt}")
+    print(f"wrote {page}: open it in a browser (file://{page.resolve()})")
     return 0

@@ -64,7 +64,7 @@ _IGNORED_DETECTION_RANK = 10.0
 
 #: {name: {metric: {"AP40": [easy, moderate, hard], "AP11": [...]}}}, percent; None where a
 #: level has no counted ground truth (or for aos, when detections carry no orientation).
-KittiResults = dict[str, dict[str, dict[str, list[float | None]]]]
+KittiResults = dict[str, dict[str, dict[str, list]]]
 
 
 @dataclass(frozen=True, eq=False)
@@ -271,11 +271,13 @@ def _class_results(
     dont_care_overlap: np.ndarray,
     with_aos: bool,
 ) -> dict[str, dict[str, list[float | None]]]:
-    """{metric: {"AP40": [easy, moderate, hard], "AP11": [...]}} of one class and overlap."""
+    """{metric: {"AP40": [easy, moderate, hard], "AP11": [...], "curve": [...]}} of one class and
+    overlap; a curve is the level's N_SAMPLE_PTS precision (or aos) entries, at recall 0, 1/40,
+    ..., 1, before the right-to-left maximum (None where no ground truth counts)."""
     neutral = NEUTRAL_CLASSES.get(cls, ())
     valid_class = np.where(gt.type == cls, 1, np.where(np.isin(gt.type, neutral), 0, -1))
     det_height = np.abs(det.bbox[:, 3] - det.bbox[:, 1])
-    results = {m: {"AP40": [None] * len(LEVELS), "AP11": [None] * len(LEVELS)} for m in METRICS}
+    results = {m: {key: [None] * len(LEVELS) for key in ("AP40", "AP11", "curve")} for m in METRICS}
     for level in range(len(LEVELS)):
         meets = (gt.difficulty >= 0) & (gt.difficulty <= level)
         ignored_gt = np.select([(valid_class == 1) & meets, valid_class >= 0], [0, 1], -1)
@@ -299,6 +301,7 @@ def _class_results(
                     ap40, ap11 = _ap(curve)
                     results[name]["AP40"][level] = ap40
                     results[name]["AP11"][level] = ap11
+                    results[name]["curve"][level] = curve.tolist()
     return results
 
 
@@ -321,7 +324,8 @@ def evaluate_kitti(
     overlaps: Mapping[str, Sequence[float]] = CLASS_OVERLAPS,
 ) -> KittiResults:
     """gt_frames {frame id: labels}, det_frames {frame id: scored detections} (a frame missing
-    means no detections) -> {name: {metric: {"AP40": [e, m, h], "AP11": [e, m, h]}}}, percent."""
+    means no detections) -> {name: {metric: {"AP40": [e, m, h], "AP11": [e, m, h], "curve":
+    [e, m, h]}}}, AP in percent, each curve the (41,) precision entries of _class_results."""
     unknown = sorted(set(det_frames) - set(gt_frames))
     if unknown:
         raise ValueError(f"detections for frames without ground truth: {unknown[:5]}")
