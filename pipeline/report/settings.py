@@ -18,7 +18,8 @@ class ReportConfig:
     thumbnail_quality: int = 80
     picture_quality: int = 90
     #: Frames, first in the gallery's order, whose pages also show the bird's-eye view and the
-    #: occupancy picture (matplotlib, about 0.3 s a frame; the others link `make inspect`).
-    detail_frames: int = 24
+    #: occupancy picture (matplotlib: the occupancy picture's R + 1 panels cost seconds a frame;
+    #: the other pages give the `make inspect` command).
+    detail_frames: int = 4
     #: Shard rows decoded at a time.
     batch_rows: int = 64
