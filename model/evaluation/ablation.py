@@ -29,11 +29,13 @@ from typing import Any
 
 import numpy as np
 
+from model.evaluation.page import write_ablation_page
 from model.evaluation.report import FITS_ROW, NETWORK_ROW, evaluate_checkpoint, result_rows
 from model.flags import add_shards_flag
 from model.training.checkpoint import CHECKPOINT_NAME
 from model.training.schedule import JOINT_STAGE_SETTINGS
 from model.training.train import main as train_main
+from pipeline.report.html import table
 
 #: (method, switches) of the paper's Table "detection modules and RoI sampling".
 DETECTION_ROWS = (
@@ -226,6 +228,7 @@ def run_ablation(
     plot_ablation(methods, out_dir / "ablation.png")
     path = out_dir / "report.md"
     path.write_text("\n".join(report_lines(result)) + "\n")
+    write_page(result, out_dir)
     return path
 
 
@@ -243,40 +246,71 @@ def _paper(value: float | None) -> str:
     return "-" if value is None else f"{value:g}"
 
 
-def report_lines(result: dict[str, Any]) -> list[str]:
-    """Markdown: the settings, then per method its figures (mean, min-max over seeds) beside
-    the paper's."""
+DEPTH_HEADERS = ("method", "seeds", "RMSE m", "Abs Rel", "EPE px", "boundary EPE px",
+                 "boundary RMSE m", "paper RMSE")  # fmt: skip
+DETECTION_HEADERS = ("method", "output", "BEV @0.5", "3D @0.5", "BEV @0.7", "3D @0.7",
+                     "paper BEV / 3D @0.7")  # fmt: skip
+
+
+def summary_note(result: dict[str, Any]) -> str:
     budget = result["budget"]
-    lines = ["# Ablation", "",
-             f"Preset {result['preset']}; shared disparity stage {budget['disparity_steps']} "
-             f"steps; every row {budget['warmup_steps'] + budget['joint_steps']} steps after it "
-             f"(methods 2-9: {budget['warmup_steps']} warm-up on the fixed stereo network, then "
-             f"{budget['joint_steps']} joint; method 1: disparity only); "
-             f"{result['seconds'] / 60:.0f} min in all. Means over seeds, min-max in brackets.",
-             "", "## Depth and disparity", "",
-             "| method | seeds | RMSE m | Abs Rel | EPE px | boundary EPE px | boundary RMSE m "
-             "| paper RMSE |", "|" + " --- |" * 8]  # fmt: skip
+    return (
+        f"Preset {result['preset']}; shared disparity stage {budget['disparity_steps']} "
+        f"steps; every row {budget['warmup_steps'] + budget['joint_steps']} steps after it "
+        f"(methods 2-9: {budget['warmup_steps']} warm-up on the fixed stereo network, then "
+        f"{budget['joint_steps']} joint; method 1: disparity only); "
+        f"{result['seconds'] / 60:.0f} min in all. Means over seeds, min-max in brackets."
+    )
+
+
+def depth_rows(result: dict[str, Any]) -> list[tuple[str, ...]]:
+    """A row of DEPTH_HEADERS per method: its figures (mean, min-max over seeds), the paper's."""
+    rows = []
     for name, method in result["methods"].items():
         f = method["figures"]
-        cells = [_spread(f["rmse_m"], "{:.3f}"), _spread(f["abs_rel"], "{:.4f}"),
-                 _spread(f["epe_px"], "{:.3f}"), _spread(f["boundary_epe_px"], "{:.3f}"),
-                 _spread(f["boundary_rmse_m"], "{:.3f}")]  # fmt: skip
-        paper = PAPER_ROWS[method_id(name)][0]
-        lines.append(f"| {name} | {method['seeds']} | " + " | ".join(cells)
-                     + f" | {_paper(paper)} |")  # fmt: skip
-    lines += ["", "## Detection: Car AP40, moderate", "",
-              "| method | output | BEV @0.5 | 3D @0.5 | BEV @0.7 | 3D @0.7 | paper BEV / 3D @0.7 |",
-              "|" + " --- |" * 7]  # fmt: skip
+        rows.append((name, str(method["seeds"]), _spread(f["rmse_m"], "{:.3f}"),
+                     _spread(f["abs_rel"], "{:.4f}"), _spread(f["epe_px"], "{:.3f}"),
+                     _spread(f["boundary_epe_px"], "{:.3f}"),
+                     _spread(f["boundary_rmse_m"], "{:.3f}"),
+                     _paper(PAPER_ROWS[method_id(name)][0])))  # fmt: skip
+    return rows
+
+
+def detection_rows(result: dict[str, Any]) -> list[tuple[str, ...]]:
+    """A row of DETECTION_HEADERS per method and result row (network, network + fits)."""
+    rows = []
     for name, method in result["methods"].items():
         f = method["figures"]
         paper = PAPER_ROWS[method_id(name)]
         for output in (NETWORK_ROW, FITS_ROW):
             cells = [_spread(f[f"{output} {m} @{o}"], "{:.2f}")
                      for o in ("0.5", "0.7") for m in ("bev", "3d")]  # fmt: skip
-            lines.append(f"| {name} | {output} | " + " | ".join(cells)
-                         + f" | {_paper(paper[1])} / {_paper(paper[2])} |")  # fmt: skip
-    lines += ["", "![depth RMSE and boundary EPE per method, one dot a seed](ablation.png)"]
-    return lines
+            rows.append((name, output, *cells, f"{_paper(paper[1])} / {_paper(paper[2])}"))
+    return rows
+
+
+def _markdown(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    lines = ["| " + " | ".join(headers) + " |", "|" + " --- |" * len(headers)]
+    return lines + ["| " + " | ".join(row) + " |" for row in rows]
+
+
+def report_lines(result: dict[str, Any]) -> list[str]:
+    """Markdown: the settings, then per method its figures (mean, min-max over seeds) beside
+    the paper's."""
+    return ["# Ablation", "", summary_note(result), "", "## Depth and disparity", "",
+            *_markdown(DEPTH_HEADERS, depth_rows(result)), "",
+            "## Detection: Car AP40, moderate", "",
+            *_markdown(DETECTION_HEADERS, detection_rows(result)), "",
+            "![depth RMSE and boundary EPE per method, one dot a seed](ablation.png)"]  # fmt: skip
+
+
+def write_page(result: dict[str, Any], out_dir: Path) -> Path:
+    """The ablation's HTML page (model.evaluation.page) with report_lines' tables."""
+    tables = [table(DEPTH_HEADERS, depth_rows(result), caption="Depth and disparity",
+                    text_columns=2),
+              table(DETECTION_HEADERS, detection_rows(result),
+                    caption="Detection: Car AP40, moderate", text_columns=2)]  # fmt: skip
+    return write_ablation_page(out_dir, tables, [summary_note(result)], out_dir / "ablation.png")
 
 
 def plot_ablation(methods: dict[str, dict[str, Any]], path: Path) -> None:
