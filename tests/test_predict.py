@@ -144,6 +144,10 @@ def test_ablation_rows_are_distinct_but_method_9_is_method_5() -> None:
         with_overrides(TINY, list(settings))  # every row is a valid configuration
 
 
+#: Prediction's proposal counts for a smoke run: its scores are not read, its cost is.
+FEW_PROPOSALS = ["network.test_pre_nms_proposals=500", "network.test_proposals=32"]
+
+
 def test_a_tiny_ablation_writes_its_tables_json_and_figure(
     synthetic_shards: Path, tmp_path: Path
 ) -> None:
@@ -153,7 +157,8 @@ def test_a_tiny_ablation_writes_its_tables_json_and_figure(
 
     torch.set_num_threads(2)
     budget = AblationBudget(1, 1, 1)
-    report = run_ablation(synthetic_shards, tmp_path, "tiny", budget, FAST, ["1", "5"], 1)
+    settings = [*FAST, *FEW_PROPOSALS]
+    report = run_ablation(synthetic_shards, tmp_path, "tiny", budget, settings, ["1", "5"], 1)
     result = json.loads((tmp_path / "ablation.json").read_text())
     assert list(result["methods"]) == ["1: PSMNet (no detection)", "5: + select (RoISelect)"]
     shared = json.loads((tmp_path / "shared" / "summary.json").read_text())
@@ -177,7 +182,7 @@ def test_a_tiny_ablation_writes_its_tables_json_and_figure(
     assert (tmp_path / "ablation.png").stat().st_size > 5_000
     trained = tmp_path / "method_1/seed_0/continued/checkpoint.pt"
     stamp = trained.stat().st_mtime_ns
-    again = run_ablation(synthetic_shards, tmp_path, "tiny", budget, FAST, ["1"], 1)
+    again = run_ablation(synthetic_shards, tmp_path, "tiny", budget, settings, ["1"], 1)
     assert "| 1: PSMNet (no detection) | 1 |" in again.read_text()
     assert trained.stat().st_mtime_ns == stamp  # a finished run is read, not trained again
 
