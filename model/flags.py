@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from pipeline.io.shards import list_shards
+from pipeline.io.shard_set import shard_files
 
 #: Exit status of a command given no usable input: no shards, a bad file (as `python -m pipeline`).
 EXIT_BAD_INPUT = 2
@@ -34,8 +34,9 @@ def add_split_flags(parser: argparse.ArgumentParser) -> None:
 
 
 def split_shard_files(args: argparse.Namespace) -> list[Path]:
-    """The shard files of args.split under args.shards; NoShardsError naming the folder if none."""
-    files = list_shards(args.shards, [args.split])
+    """The shard files of args.split under args.shards, checked (pipeline.io.shard_set:
+    ShardSetError naming a damaged shard); NoShardsError naming the folder if none."""
+    files = shard_files(args.shards, [args.split])
     if not files:
         raise NoShardsError(f"no shards in {Path(args.shards) / args.split}")
     return files

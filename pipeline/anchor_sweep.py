@@ -47,7 +47,7 @@ from pipeline.config import (
 from pipeline.io.frame import Frame
 from pipeline.io.kitti import discover_frames, read_frame
 from pipeline.io.rows import calibration_from_row, labels_from_objects
-from pipeline.io.shards import list_shards
+from pipeline.io.shard_set import shard_files
 from pipeline.stats import DEPTH_BIN_NAMES, depth_bin
 from stages import rpn_targets, uvd_boxes
 
@@ -130,7 +130,7 @@ def frames_from_dataset(root: Path) -> list[Frame]:
 def frames_from_shards(shards: Path) -> list[Frame]:
     """The calibration, image size and labels of every shard row under `shards` as frames (no
     images, no LiDAR: the anchor stages need neither)."""
-    files = list_shards(shards)
+    files = shard_files(shards)
     if not files:
         raise ValueError(f"no shard files under {shards}")
     columns = ["frame_id", "split", "source", "width", "height", "objects", "P0", "P1", "P2", "P3",

@@ -10,8 +10,11 @@ import argparse
 import hashlib
 import logging
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
+
+from tqdm import tqdm
 
 from pipeline.config import LidarConfig, PipelineConfig, ShardConfig, VolumeGridConfig
 from pipeline.engine import (
@@ -25,6 +28,8 @@ from pipeline.io.errors import InputError
 from pipeline.io.kitti import discover_frames
 from pipeline.io.manifest import ERRORS_NAME, QUARANTINE_NAME, RunLockError
 from pipeline.io.refs import KITTI_OBJECT
+from pipeline.io.shard_set import ShardSetError
+from pipeline.runner import SHARDS_FOLDER
 from pipeline.sources import add_source_arguments, record_selection, source_frames, source_report
 
 log = logging.getLogger("pipeline")
@@ -101,6 +106,7 @@ def command_run(args: argparse.Namespace) -> int:
         workers=args.workers,
         ray_address=args.ray_address,
         force=args.force,
+        verify=args.verify,
     )
     summary = run_pipeline(refs, out, config, options)
     print(f"stages done: {data} -> {out / 'shards'}")
@@ -117,6 +123,27 @@ def command_run(args: argparse.Namespace) -> int:
         return EXIT_STAGE_ERROR
     if summary.frames_quarantined and not args.keep_going:
         return EXIT_QUARANTINED
+    return 0
+
+
+def command_verify(args: argparse.Namespace) -> int:
+    """Every shard's content digest against the manifest's: one line a bad shard, exit 2."""
+    from pipeline.io.shard_set import verify_shards
+
+    shards = Path(args.out) / SHARDS_FOLDER
+    start = time.perf_counter()
+    with tqdm(unit="B", unit_scale=True, disable=not sys.stderr.isatty(), desc="verify") as bar:
+        report = verify_shards(shards, on_shard=bar.update)
+    seconds = time.perf_counter() - start
+    for problem in report.problems:
+        print(f"error: {problem}", file=sys.stderr)
+    if report.problems:
+        return EXIT_BAD_INPUT
+    rate = report.bytes / seconds / 1e9 if seconds > 0 else float("inf")
+    print(
+        f"verified {report.shards} shards of {shards}: every content digest as listed "
+        f"({report.bytes / 1e6:.1f} MB in {seconds:.2f} s, {rate:.2f} GB/s)"
+    )
     return 0
 
 
@@ -227,11 +254,23 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--ray-address", help="address of an existing Ray cluster (with ray)")
     run.add_argument("--force", action="store_true", help="rebuild every shard")
     run.add_argument(
+        "--verify",
+        action="store_true",
+        help="keep a shard from an earlier run only when its content digest is as listed (reads "
+        "every shard; without it, a listed shard of the listed size is kept)",
+    )
+    run.add_argument(
         "--keep-going",
         action="store_true",
         help="exit 0 even when frames were quarantined",
     )
     run.set_defaults(handler=command_run)
+
+    verify = commands.add_parser(
+        "verify", help="check every shard's bytes against the manifest's digests"
+    )
+    verify.add_argument("out", help="output folder of a run (its shards are OUT/shards)")
+    verify.set_defaults(handler=command_verify)
 
     synth = commands.add_parser("synth", help="generate a synthetic KITTI dataset")
     synth.add_argument("--out", required=True)
@@ -283,7 +322,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     try:
         return args.handler(args)
-    except (InputError, RunLockError, ValueError) as error:
+    except (InputError, RunLockError, ShardSetError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except OutputFolderError as error:

@@ -13,8 +13,11 @@ it. Locally (serial or pool) a shard's closing fsync and rename run on a thread 
 while the next shard is built (pipeline.io.shards.finish_file), followed on that thread by the
 manifest's rewrite, so a shard enters the manifest only once they are done and the run's own
 thread never waits for the device; Ray workers, which may sit on other machines, finish their
-own. The run holds OUT/.lock, removes a killed run's temporaries first, rewrites the manifest
-after every shard, and writes _SUCCESS last (not when a stage failed: see pipeline.runner).
+own. The run holds OUT/.lock, removes a killed run's temporaries first, appends each finished
+shard to the journal (pipeline.io.manifest.ShardJournal), and at the end writes the manifest
+from it, removes shard files it does not list (a rerun never trusts them), and writes _SUCCESS
+last (not when a stage failed: see pipeline.runner). A rerun keeps a listed shard whose size is
+as listed, and with RunOptions.verify only one whose content digest is too; others are rebuilt.
 
 Frames lost to a stage's bug are listed, with tracebacks, in OUT/errors.jsonl and counted apart
 (RunSummary.frames_failed). An OUT that cannot take the output (full, read-only, not writable)
@@ -44,8 +47,10 @@ from pipeline.io.manifest import (
     SUCCESS_NAME,
     ManifestWriter,
     RunLock,
+    ShardJournal,
     read_manifest,
     remove_temporaries,
+    remove_unlisted_shards,
     write_errors,
     write_quarantine,
 )
@@ -72,6 +77,7 @@ class RunOptions:
     ray_address: str | None = None
     force: bool = False
     progress: bool | None = None  # None: a bar only when stderr is a terminal
+    verify: bool = False  # keep a listed shard only when its content digest is as listed
 
     @property
     def worker_count(self) -> int:
@@ -116,6 +122,7 @@ def _serial(tasks, previous, config, out_dir, options, bar) -> Iterator[ShardOut
             options.force,
             on_frame=lambda: bar.update(1),
             durable=False,
+            verify=options.verify,
         )
         yield outcome
 
@@ -124,7 +131,7 @@ def _durable_in_order(
     outcomes: Iterator[ShardOutcome], record: Callable[[ShardOutcome], None]
 ) -> Iterator[ShardOutcome]:
     """The outcomes of an executor whose shards are left pending, each once its shard is
-    durable and in place and `record` (the manifest's rewrite) has run for it: finish_file and
+    durable and in place and `record` (the journal's append) has run for it: finish_file and
     then record run on a thread while the next outcome is made (the next shard built), so their
     fsyncs' waits for the device overlap that work; one thread keeps them in order. When making
     the next one fails, the shard finished before it is still reported (its manifest entry is
@@ -196,6 +203,7 @@ def _process_pool(tasks, previous, config, out_dir, options, bar) -> Iterator[Sh
                 previous.get(task.relative_path),
                 options.force,
                 durable=False,
+                verify=options.verify,
             ): task
             for task in tasks
         }
@@ -260,7 +268,12 @@ def _ray(tasks, previous, config, out_dir, options, bar) -> Iterator[ShardOutcom
         remote = ray.remote(max_retries=RAY_TASK_RETRIES)(build_shard_task)
         pending = {
             remote.remote(
-                task, config, out_dir, previous.get(task.relative_path), options.force
+                task,
+                config,
+                out_dir,
+                previous.get(task.relative_path),
+                options.force,
+                verify=options.verify,
             ): task
             for task in tasks
         }
@@ -342,7 +355,7 @@ def _run(
         removed = remove_temporaries(shards_dir)
         if removed:
             log.warning("removed %d temporaries left by an interrupted run", removed)
-        previous = read_manifest(shards_dir)
+        previous = read_manifest(shards_dir)  # and the journal a killed run left
         planned = {t.relative_path for t in tasks}
         # Entries of shards this run does not plan (another split, say) are kept as they are.
         entries = {p: e for p, e in previous.items() if p not in planned}
@@ -356,12 +369,14 @@ def _run(
         else:
             executor = _serial
 
-        manifest = ManifestWriter(shards_dir, config_hash)
+        journal = ShardJournal(shards_dir)
 
         def record(outcome: ShardOutcome) -> None:
-            """The manifest rewritten with the outcome's shard, once that shard is durable."""
+            """The outcome's shard appended to the journal, once that shard is durable; a kept
+            shard, listed already by the manifest or the journal, costs no line."""
             entries[outcome.entry.path] = outcome.entry
-            manifest.write(entries.values())
+            if previous.get(outcome.entry.path) != outcome.entry:  # else listed already
+                journal.append(outcome.entry)
 
         with (
             tqdm(total=len(refs), unit="frame", disable=not show, desc="stages") as bar,
@@ -377,6 +392,11 @@ def _run(
         lost = remove_temporaries(shards_dir)
         if lost:  # tasks that died with their worker or node, each run again elsewhere
             log.info("removed %d temporaries of shard tasks lost and run again", lost)
+        ManifestWriter(shards_dir, config_hash).write(entries.values())
+        journal.remove()
+        unlisted = remove_unlisted_shards(shards_dir, entries)
+        if unlisted:
+            log.warning("removed %d shard files the manifest does not list", unlisted)
         write_quarantine(out_dir, [r for e in entries.values() for r in e.quarantined])
         errors = [r for e in entries.values() for r in e.errors]
         write_errors(out_dir, errors)

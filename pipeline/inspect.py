@@ -21,7 +21,7 @@ from pipeline.geometry.boxes3d import box_corners
 from pipeline.io.labels import DONT_CARE
 from pipeline.io.png import decode_disparity_png, decode_png
 from pipeline.io.rows import calibration_from_row
-from pipeline.io.shards import list_shards
+from pipeline.io.shard_set import shard_files
 from schemas.occupancy import unpack_occupancy
 
 IN_VOLUME_BGR = (60, 220, 60)
@@ -32,7 +32,7 @@ POINT_RADIUS_PX = 1
 
 def load_row(shards: Path, frame_id: str, split: str | None = None) -> dict[str, Any]:
     """The shard row of one frame; ValueError when it is not there or is ambiguous."""
-    dataset = ds.dataset(list_shards(shards), format="parquet")
+    dataset = ds.dataset(shard_files(shards), format="parquet")
     condition = ds.field("frame_id") == frame_id
     if split is not None:
         condition &= ds.field("split") == split

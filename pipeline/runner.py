@@ -164,9 +164,11 @@ def build_shard_task(
     force: bool = False,
     on_frame: Callable[[], None] | None = None,
     durable: bool = True,
+    verify: bool = False,
 ) -> ShardOutcome:
-    """Build one shard, or keep it when `previous` says it is current; bad frames quarantined;
-    durable=False leaves a built shard pending (the module docstring).
+    """Build one shard, or keep it when `previous` says it is current (entry_is_current: its
+    size, and with verify its digest, as listed); bad frames quarantined; durable=False leaves
+    a built shard pending (the module docstring).
 
     Numeric libraries run single-threaded here: parallelism comes from running shards side by
     side, and a multi-threaded BLAS in every worker oversubscribes the cores (two workers ran
@@ -175,7 +177,7 @@ def build_shard_task(
     """
     keep_freed_memory()  # per process: a pool's or Ray's worker as well as this one
     with threadpool_limits(limits=1):
-        return _build_shard(task, config, out_dir, previous, force, on_frame, durable)
+        return _build_shard(task, config, out_dir, previous, force, on_frame, durable, verify)
 
 
 def _build_shard(
@@ -186,13 +188,14 @@ def _build_shard(
     force: bool,
     on_frame: Callable[[], None] | None,
     durable: bool,
+    verify: bool,
 ) -> ShardOutcome:
     start = time.perf_counter()
     config_hash = config.config_hash(SCHEMA_VERSION)
     shards_dir = out_dir / SHARDS_FOLDER
     if not force and previous is not None:
         inputs = compute_inputs_hash(task.frames)
-        if entry_is_current(shards_dir, previous, config_hash, inputs):
+        if entry_is_current(shards_dir, previous, config_hash, inputs, verify):
             return ShardOutcome(previous, True, time.perf_counter() - start)
     quarantined: list[QuarantineRecord] = []
     errors: list[ErrorRecord] = []

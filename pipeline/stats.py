@@ -18,7 +18,8 @@ import numpy as np
 import pyarrow.dataset as ds
 
 from pipeline.io.labels import DONT_CARE
-from pipeline.io.shards import list_shards, read_shard_metadata
+from pipeline.io.shard_set import shard_files
+from pipeline.io.shards import read_shard_metadata
 from schemas.occupancy import unpack_occupancy
 
 DEPTH_BINS_M = (0.0, 10.0, 20.0, 30.0, 40.0, 50.0, float("inf"))
@@ -64,7 +65,7 @@ class _Collected:
 
 
 def _collect(shards: Path) -> tuple[_Collected, dict[str, Any]]:
-    files = list_shards(shards)
+    files = shard_files(shards)
     if not files:
         raise ValueError(f"no shard files under {shards}")
     metadata = read_shard_metadata(files[0])

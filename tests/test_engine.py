@@ -17,6 +17,7 @@ from pipeline.engine import RunOptions, run_pipeline
 from pipeline.io.digests import file_digest
 from pipeline.io.kitti import discover_frames
 from pipeline.io.manifest import (
+    JOURNAL_NAME,
     MANIFEST_NAME,
     MANIFEST_VERSION,
     QUARANTINE_NAME,
@@ -143,8 +144,12 @@ def test_rerun_skips_current_and_rebuilds_damaged_shards(dataset: Path, tmp_path
     data = bytearray((shards / "training-00003.parquet").read_bytes())
     data[100] ^= 0xFF  # corrupt, same size
     (shards / "training-00003.parquet").write_bytes(bytes(data))
-    repaired = _run(dataset, out, workers=1)
-    assert (repaired.shards_built, repaired.shards_skipped) == (3, 1)
+    (shards / "training-00009.parquet").write_bytes(data)  # a file no manifest lists
+    repaired = _run(dataset, out, workers=1)  # sizes only: the missing and the truncated one
+    assert (repaired.shards_built, repaired.shards_skipped) == (2, 2)
+    assert not (shards / "training-00009.parquet").exists()  # never trusted, removed
+    verified = _run(dataset, out, workers=1, verify=True)  # digests: the altered one too
+    assert (verified.shards_built, verified.shards_skipped) == (1, 3)
     assert _outputs(out) == first
     forced = _run(dataset, out, workers=1, force=True)
     assert forced.shards_built == 4
@@ -171,17 +176,18 @@ def test_killed_run_then_rerun_matches_clean_run(
     command += ["--frames-per-shard", "2", "--row-group-frames", "1", "--workers", "1"]
     process = subprocess.Popen(command, cwd=PROJECT_ROOT, stdout=subprocess.DEVNULL)
     deadline = time.monotonic() + 60
-    # Kill while a shard is half written: a temporary exists and the manifest lists some shards.
+    # Kill while a shard is half written: a temporary exists and the journal lists some shards.
     while time.monotonic() < deadline and process.poll() is None:
         temporaries = list((out / "shards").rglob(".*.tmp-*")) if out.exists() else []
-        if temporaries and (out / "shards" / MANIFEST_NAME).exists():
+        if temporaries and (out / "shards" / JOURNAL_NAME).exists():
             os.kill(process.pid, signal.SIGKILL)
             break
         time.sleep(0.002)
     process.wait()
     assert process.returncode == -signal.SIGKILL, "the run ended before it could be killed"
     leftover = _outputs(out)
-    assert SUCCESS_NAME not in "".join(leftover)
+    assert SUCCESS_NAME not in "".join(leftover) and MANIFEST_NAME not in "".join(leftover)
+    assert read_manifest(out / "shards")  # the journal says what is done
     for name in leftover:
         if name.endswith(".parquet"):
             assert name in clean_run and leftover[name] == clean_run[name]  # no partial shard

@@ -38,8 +38,9 @@ from pipeline.io.manifest import (
     MANIFEST_NAME,
     QUARANTINE_NAME,
     SUCCESS_NAME,
-    ManifestWriter,
     ShardEntry,
+    ShardJournal,
+    read_manifest,
 )
 from pipeline.io.shards import OutputError
 from pipeline.testdata import make_stereo_dataset
@@ -118,10 +119,8 @@ def _assert_nothing_partial(out: Path, clean: dict[str, bytes]) -> None:
     on_disk = {name for name in files if name.endswith(".parquet")}
     for name in on_disk:
         assert files[name] == clean[name]
-    manifest_name = f"shards/{MANIFEST_NAME}"
-    if manifest_name in files:
-        listed = {f"shards/{e['path']}" for e in json.loads(files[manifest_name])["shards"]}
-        assert listed <= on_disk
+    listed = {f"shards/{path}" for path in read_manifest(out / "shards")}  # manifest and journal
+    assert listed <= on_disk
 
 
 # ----------------------------------------------------------------------------- stage bugs
@@ -246,9 +245,9 @@ def test_a_shard_is_listed_only_once_fsynced_and_in_place(
     dataset: Path, clean_run: dict[str, bytes], tmp_path: Path, monkeypatch, workers: int
 ) -> None:
     """Local runs leave a shard's fsync and rename to a thread of the run's process, while the
-    next shard is built: the manifest lists a shard only after its temporary was fsynced (here,
+    next shard is built: the journal lists a shard only after its temporary was fsynced (here,
     in this process) and renamed into place. A slow device (each shard's fsync 0.3 s) makes a
-    manifest written too early visible."""
+    journal line written too early visible."""
     synced: list[str] = []
     real_fsync = os.fsync
 
@@ -259,20 +258,18 @@ def test_a_shard_is_listed_only_once_fsynced_and_in_place(
         real_fsync(fd)
         synced.append(name)
 
-    real_write = ManifestWriter.write
+    real_append = ShardJournal.append
     listed: list[str] = []
 
-    def write(self: ManifestWriter, entries) -> None:
-        entries: list[ShardEntry] = list(entries)
-        for entry in entries:
-            final = self.path.parent / entry.path
-            assert final.read_bytes() == clean_run[f"shards/{entry.path}"], entry.path
-            assert any(name.startswith(f".{final.name}.tmp-") for name in synced), entry.path
-        listed.extend(e.path for e in entries)
-        real_write(self, entries)
+    def append(self: ShardJournal, entry: ShardEntry) -> None:
+        final = self.path.parent / entry.path
+        assert final.read_bytes() == clean_run[f"shards/{entry.path}"], entry.path
+        assert any(name.startswith(f".{final.name}.tmp-") for name in synced), entry.path
+        listed.append(entry.path)
+        real_append(self, entry)
 
     monkeypatch.setattr(shards.os, "fsync", fsync)
-    monkeypatch.setattr(ManifestWriter, "write", write)
+    monkeypatch.setattr(ShardJournal, "append", append)
     out = tmp_path / "out"
     summary = run_pipeline(discover_frames(dataset), out, CONFIG, RunOptions(workers=workers))
     assert summary.shards_built == FRAMES and len(set(listed)) == FRAMES
@@ -301,8 +298,7 @@ def test_a_device_full_only_at_the_closing_fsync_ends_the_run_the_same(
     assert message.startswith(f"OUT {out} cannot take the output: writing {shard}")
     assert f"it needs {shards.format_size(len(clean_run[shard]))}" in message
     _assert_nothing_partial(out, clean_run)
-    manifest = json.loads((out / "shards" / MANIFEST_NAME).read_text())
-    assert [e["path"] for e in manifest["shards"]] == ["training/training-00000.parquet"]
+    assert list(read_manifest(out / "shards")) == ["training/training-00000.parquet"]  # journal
     monkeypatch.undo()
     summary = run_pipeline(discover_frames(dataset), out, CONFIG, RunOptions(workers=1))
     assert (summary.shards_skipped, summary.shards_built) == (1, 3)

@@ -29,6 +29,7 @@ from pipeline.geometry.calibration import CALIBRATION_SHAPES, Calibration
 from pipeline.io.labels import ObjectLabels
 from pipeline.io.refs import SCENEFLOW, VKITTI2
 from pipeline.io.rows import calibration_from_row, labels_from_objects
+from pipeline.io.shard_set import row_group_error
 
 #: Columns read, and the object fields and list columns with the width of their vector items.
 _PLAIN_COLUMNS = ("frame_id", "width", "height", "left_png", "right_png", "disparity_png")
@@ -122,11 +123,13 @@ def uses_dense_truth(dataset: str, num_lidar_pixels: int, has_dense: bool, targe
 def read_row_group(path: Path, row_group: int, disparity_target: str = "auto") -> list[FrameRow]:
     """One row group of a shard -> its rows, in stored order; the dense ground truth is read
     for the rows whose target (uses_dense_truth with disparity_target) it is."""
-    parquet = pq.ParquetFile(path)
-    table = parquet.read_row_group(row_group, columns=list(_COLUMNS))
+    with row_group_error(path, row_group):  # a damaged one named with its shard
+        parquet = pq.ParquetFile(path)
+        table = parquet.read_row_group(row_group, columns=list(_COLUMNS))
 
     def dense() -> list[bytes | None]:
-        return parquet.read_row_group(row_group, columns=[DENSE_COLUMN]).column(0).to_pylist()
+        with row_group_error(path, row_group):
+            return parquet.read_row_group(row_group, columns=[DENSE_COLUMN]).column(0).to_pylist()
 
     return _frame_rows(table, disparity_target, dense)
 
@@ -162,7 +165,9 @@ def read_frames(
     for path, footer in footers.items():
         parquet = pq.ParquetFile(path, metadata=footer)
         for group in range(footer.num_row_groups):
-            yield from read_row_group_with_truth(parquet, group)
+            with row_group_error(path, group):  # a damaged one named with its shard
+                frames = read_row_group_with_truth(parquet, group)
+            yield from frames
 
 
 def _frame_rows(

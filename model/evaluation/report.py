@@ -42,7 +42,7 @@ from model.prediction.predict import DENSE_TRUTH_FOLDER, predict, read_frames_in
 from pipeline.io.labels import read_labels
 from pipeline.io.png import decode_disparity_png
 from pipeline.io.refs import VKITTI2
-from pipeline.io.shards import list_shards
+from pipeline.io.shard_set import shard_files
 
 REPORT_NAME = "report.md"
 METRICS_NAME = "metrics.json"
@@ -243,7 +243,7 @@ def write_report(out_dir: Path, title: str, rows: dict[str, dict[str, Any]],
 def evaluate_checkpoint(checkpoint: Path, shards: Path, out_dir: Path, split: str = "val",
                         overrides: Sequence[str] = ()) -> dict[str, Any]:  # fmt: skip
     """Predict a split with a checkpoint into out_dir and score it."""
-    files = list_shards(shards, [split])
+    files = shard_files(shards, [split])
     if not files:
         raise FileNotFoundError(f"no shards in {shards / split}")
     predict(checkpoint, files, out_dir, list(overrides))

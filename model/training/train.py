@@ -48,7 +48,7 @@ from model.training.checkpoint import (
 from model.training.losses import compute_losses
 from model.training.plots import plot_loss_curve
 from model.training.validate import endpoint_error
-from pipeline.io.shards import list_shards
+from pipeline.io.shard_set import shard_files
 
 log = logging.getLogger("model.training.train")
 METRICS_NAME = "metrics.jsonl"
@@ -114,10 +114,10 @@ class Trainer:
             if torch.cuda.is_available()
             else torch.device("cpu")
         )
-        train_files = list_shards(shards, TRAIN_SPLITS)
+        train_files = shard_files(shards, TRAIN_SPLITS)  # checked: pipeline.io.shard_set
         if not train_files:
             raise FileNotFoundError(f"no training shards under {shards}/{{train,training}}/")
-        self.val_files = list_shards(shards, VAL_SPLITS)
+        self.val_files = shard_files(shards, VAL_SPLITS)
         layout = read_pipeline_config(train_files[0])
         config = follow_shards(config, layout.grid.max_disparity, len(layout.anchors.templates))
         self.config = config

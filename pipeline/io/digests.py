@@ -34,13 +34,14 @@ def bytes_digest(data: bytes) -> str:
     return xxhash.xxh3_128(data).hexdigest()
 
 
-def file_digest(path: Path) -> str:
-    """The content digest of a file's bytes, hex (32 digits), read in chunks into one buffer.
+def file_digest(path: Path, chunk: int = _DIGEST_CHUNK) -> str:
+    """The content digest of a file's bytes, hex (32 digits), read in `chunk`-byte reads into
+    one buffer.
 
     readinto a buffer of _DIGEST_CHUNK bytes: reading fresh 1 MiB bytes objects instead took
     1.0 ms for a 1.6 MB velodyne scan here (each a new large allocation), this 0.18 ms."""
     digest = new_digest()
-    view = memoryview(bytearray(_DIGEST_CHUNK))
+    view = memoryview(bytearray(chunk))
     with open(path, "rb", buffering=0) as handle:
         while count := handle.readinto(view):
             digest.update(view[:count])

@@ -1,9 +1,15 @@
 """The run's bookkeeping in OUT: the shard manifest, the quarantine list, _SUCCESS and the lock.
 
+- OUT/shards/_journal.jsonl: while a run is under way, one JSON line a finished shard (its
+  ShardEntry), appended and fsynced once the shard is durable and in place (ShardJournal): the
+  bytes a run writes to record its shards grow linearly with them, and a killed run leaves the
+  journal from which a rerun knows what is done. A torn last line (killed mid-append) is ignored.
 - OUT/shards/_manifest.json: every shard's frames, rows, bytes, content digest, and the hashes of
-  the configuration and of the input files that made it. Rewritten atomically after each shard, in
-  sorted order and without timestamps, so the same inputs always give the same manifest; one line
-  a shard (ManifestWriter).
+  the configuration and of the input files that made it, written atomically once, at the end of a
+  run, from the earlier manifest and the journal (which is then removed); in sorted order and
+  without timestamps, so the same inputs always give the same manifest; one line a shard
+  (ManifestWriter). Manifests of earlier runs, written whole after every shard, have the same
+  format and are read as they are.
 - OUT/quarantine.jsonl: one JSON line a refused frame (frame id, source, file at fault, reason):
   bad data, an InputError.
 - OUT/errors.jsonl: one JSON line a frame on which a stage failed with any other exception (a bug,
@@ -29,9 +35,17 @@ from typing import IO, Any
 
 from pipeline.io.digests import file_digest, new_digest
 from pipeline.io.kitti import FrameRef
-from pipeline.io.shards import TEMPORARY_PREFIX, atomic_write_bytes
+from pipeline.io.shards import (
+    TEMPORARY_PREFIX,
+    OutputError,
+    atomic_write_bytes,
+    fsync_directory,
+    list_shards,
+    output_problem,
+)
 
 MANIFEST_NAME = "_manifest.json"
+JOURNAL_NAME = "_journal.jsonl"
 SUCCESS_NAME = "_SUCCESS"
 QUARANTINE_NAME = "quarantine.jsonl"
 ERRORS_NAME = "errors.jsonl"
@@ -126,8 +140,15 @@ def inputs_hash(frames: Iterable[FrameRef], known: Mapping[Path, str] | None = N
 
 
 def read_manifest(shards_dir: Path) -> dict[str, ShardEntry]:
-    """The manifest's entries by shard path; empty when there is none, it is unreadable or of
-    another MANIFEST_VERSION."""
+    """The entries by shard path of the manifest and, over them, of the journal a run left
+    (read_journal); empty when there is neither, the manifest is unreadable or of another
+    MANIFEST_VERSION."""
+    return {**read_compacted_manifest(shards_dir), **read_journal(shards_dir)}
+
+
+def read_compacted_manifest(shards_dir: Path) -> dict[str, ShardEntry]:
+    """The entries of _manifest.json alone, by shard path; empty when there is none, it is
+    unreadable or of another MANIFEST_VERSION."""
     path = shards_dir / MANIFEST_NAME
     try:
         data = json.loads(path.read_text())
@@ -138,14 +159,71 @@ def read_manifest(shards_dir: Path) -> dict[str, ShardEntry]:
         return {}
 
 
+def read_journal(shards_dir: Path) -> dict[str, ShardEntry]:
+    """The entries of a run's journal by shard path, a later line over an earlier one; empty
+    when there is none. A line that does not parse is left out: only the last can be torn (a
+    kill in the middle of its append), and its shard is then rebuilt."""
+    path = shards_dir / JOURNAL_NAME
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        return {}
+    entries: dict[str, ShardEntry] = {}
+    for line in text.splitlines():
+        try:
+            entry = ShardEntry.from_json(json.loads(line))
+        except (json.JSONDecodeError, KeyError, TypeError, AttributeError):
+            continue
+        entries[entry.path] = entry
+    return entries
+
+
+class ShardJournal:
+    """OUT/shards/_journal.jsonl: an entry a line, appended and fsynced as each shard is done.
+
+    `bytes_written` counts what this journal appended (a run's record of its shards costs
+    O(shards) bytes; the manifest written once at the end adds as much again).
+    """
+
+    def __init__(self, shards_dir: Path) -> None:
+        self.path = shards_dir / JOURNAL_NAME
+        self.bytes_written = 0
+        self._created = False
+
+    def append(self, entry: ShardEntry) -> None:
+        """Append the entry's line and make it durable (OutputError when OUT refuses it)."""
+        data = (entry.manifest_line + "\n").encode()
+        try:
+            fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666)
+            try:
+                view = memoryview(data)
+                while view:
+                    view = view[os.write(fd, view) :]
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            if not self._created:  # the journal's own name made durable once
+                fsync_directory(self.path.parent)
+                self._created = True
+        except OSError as error:
+            problem = output_problem(error)
+            if problem is None:
+                raise
+            raise OutputError(self.path, problem) from None
+        self.bytes_written += len(data)
+
+    def remove(self) -> None:
+        """Delete the journal, once a manifest lists all of it."""
+        self.path.unlink(missing_ok=True)
+
+
 class ManifestWriter:
     """Writes OUT/shards/_manifest.json for one run: a JSON object, a line a key and a line a
     shard, the shards sorted by path.
 
-    A run rewrites it after every shard, so a rewrite joins lines rendered once (the run's
-    configuration hash and selection here, each entry's ShardEntry.manifest_line) rather than
-    encoding every entry again: json.dumps with indent of all entries took 52 ms a rewrite at
-    700 shards (Eigen's training set), a cost growing with the square of a build's shards.
+    A run writes it once, at its end (the journal records shards as they finish); the text
+    joins lines rendered once (the run's configuration hash and selection here, each entry's
+    ShardEntry.manifest_line). `bytes_written` counts what this writer wrote.
     """
 
     def __init__(self, shards_dir: Path, config_hash: str) -> None:
@@ -157,13 +235,15 @@ class ManifestWriter:
         self._head = [
             f" {json.dumps(key)}: {json.dumps(head[key], sort_keys=True)}," for key in sorted(head)
         ]
+        self.bytes_written = 0
 
     def write(self, entries: Iterable[ShardEntry]) -> None:
         """Atomically replace the manifest with one listing `entries`."""
         lines = [e.manifest_line for e in sorted(entries, key=lambda e: e.path)]
         shards = ' "shards": []' if not lines else ' "shards": [\n  ' + ",\n  ".join(lines) + "\n ]"
-        text = "\n".join(["{", *self._head, shards, "}"]) + "\n"
-        atomic_write_bytes(self.path, text.encode())
+        data = ("\n".join(["{", *self._head, shards, "}"]) + "\n").encode()
+        atomic_write_bytes(self.path, data)
+        self.bytes_written += len(data)
 
 
 def write_quarantine(out_dir: Path, records: Iterable[QuarantineRecord]) -> None:
@@ -185,9 +265,16 @@ def write_errors(out_dir: Path, records: Iterable[ErrorRecord]) -> None:
     atomic_write_bytes(path, text.encode())
 
 
-def entry_is_current(shards_dir: Path, entry: ShardEntry | None, config_hash: str, inputs: str):
-    """Whether a manifest entry's shard can be kept: same configuration and inputs, file intact,
-    and no frame lost to a stage error (the code may have been fixed since)."""
+def entry_is_current(
+    shards_dir: Path,
+    entry: ShardEntry | None,
+    config_hash: str,
+    inputs: str,
+    verify: bool = False,
+) -> bool:
+    """Whether a manifest entry's shard can be kept: same configuration and inputs, no frame lost
+    to a stage error (the code may have been fixed since), and the file there with the listed
+    size, and with verify its listed content digest too (a read of every byte)."""
     if entry is None or entry.errors:
         return False
     if entry.config_hash != config_hash or entry.inputs_hash != inputs:
@@ -195,7 +282,7 @@ def entry_is_current(shards_dir: Path, entry: ShardEntry | None, config_hash: st
     path = shards_dir / entry.path
     if not path.is_file() or path.stat().st_size != entry.bytes:
         return False
-    return file_digest(path) == entry.xxh3_128
+    return not verify or file_digest(path) == entry.xxh3_128
 
 
 def remove_temporaries(shards_dir: Path) -> int:
@@ -204,6 +291,17 @@ def remove_temporaries(shards_dir: Path) -> int:
     for path in shards_dir.rglob(f"{TEMPORARY_PREFIX}*.tmp-*"):
         path.unlink(missing_ok=True)
         removed += 1
+    return removed
+
+
+def remove_unlisted_shards(shards_dir: Path, entries: Mapping[str, ShardEntry]) -> int:
+    """Delete the shard files under shards_dir that `entries` do not list (left from another
+    run or configuration, or copied in): no reader or rerun would trust them. Returns the count."""
+    removed = 0
+    for path in list_shards(shards_dir):
+        if path.relative_to(shards_dir).as_posix() not in entries:
+            path.unlink(missing_ok=True)
+            removed += 1
     return removed
 
 
