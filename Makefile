@@ -9,6 +9,8 @@ EXECUTOR ?= local
 RAY_ADDRESS ?=
 ALLOW_MISSING_RIGHT ?= 0
 FILTER_BLEEDING ?= 0
+# VERIFY=1: a rerun keeps a shard only when its content digest is as listed (reads every shard).
+VERIFY ?= 0
 # make stages SOURCE=kitti-object|kitti-raw|sceneflow|vkitti2 [SPLIT='list ...'] (docs/datasets.md).
 # RUN_FLAGS is expanded here, before predict/eval's SPLIT default below.
 SOURCE  ?=
@@ -18,13 +20,14 @@ RUN_FLAGS := $(if $(DATA),--data $(DATA),--synthetic-frames $(SYNTH_FRAMES)) \
              $(if $(filter 1,$(ALLOW_MISSING_RIGHT)),--allow-missing-right) \
              $(if $(filter 1,$(FILTER_BLEEDING)),--filter-bleeding) \
              $(if $(WORKERS),--workers $(WORKERS)) --executor $(EXECUTOR) \
-             $(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS))
+             $(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS)) $(if $(filter 1,$(VERIFY)),--verify)
 
-.PHONY: help setup stages stats anchor-sweep inspect train train-paper predict eval eval-vkitti2 diagnose ablation test lint format bench bench-peers bench-loader bench-train clean FORCE
+.PHONY: help setup stages verify stats anchor-sweep inspect train train-paper predict eval eval-vkitti2 diagnose ablation test lint format bench bench-peers bench-loader bench-train clean FORCE
 
 help:
 	@echo "make stages [DATA=kitti_root] [OUT=out]   build training shards (synthetic set without DATA)"
 	@echo "    [SOURCE=kitti-object|kitti-raw|sceneflow|vkitti2] [SPLIT='list_or_name ...']"
+	@echo "make verify [OUT=out]                    every shard's bytes against the manifest's digests"
 	@echo "make stats [SHARDS=out/shards]           anchor coverage table, stats.json and plots"
 	@echo "make anchor-sweep [DATA=kitti_root]      candidate anchor designs against recall (synthetic set without DATA)"
 	@echo "make inspect FRAME=000123                pictures of one frame from its shard row"
@@ -38,7 +41,8 @@ help:
 	@echo "make diagnose [CKPT=...] [SHARDS=...] [DIAGNOSE_FRAMES=N]  proposal recall, header and disparity oracles, AP"
 	@echo "make ablation [ABLATION_BUDGET=epochs=8] the paper's ablation tables, one training a row"
 	@echo "make test                                 lint, format check and the test suite"
-	@echo "make bench                                speed, scaling, memory, scale projection and peers"
+	@echo "make bench                                speed, scaling, memory, scale projection, peers,"
+	@echo "                                          the shard checks on read against a training step"
 	@echo "make bench-peers                          ours beside disparity-only scripts, same frames"
 	@echo "make bench-loader                         training loader samples/s, proposal work"
 	@echo "make bench-train                          training samples/s of both presets"
@@ -50,6 +54,10 @@ setup: .venv/.installed
 
 stages: setup
 	$(PY) -m pipeline run --out $(OUT) $(RUN_FLAGS)
+
+# Every shard's content digest against the manifest's (a rerun with VERIFY=1 rebuilds the bad ones).
+verify: setup
+	$(PY) -m pipeline verify $(OUT)
 
 stats: setup
 	$(PY) -m pipeline stats --shards $(SHARDS) --out $(OUT)/stats
@@ -191,6 +199,7 @@ bench: setup
 	$(PY) scripts/bench.py --json bench.json
 	$(PY) scripts/bench_peers.py --json bench_peers.json
 	$(PY) scripts/bench_labels.py
+	$(PY) scripts/bench_shard_check.py --json bench_shard_check.json
 
 bench-peers: setup
 	$(PY) scripts/bench_peers.py --json bench_peers.json

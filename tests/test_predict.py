@@ -95,7 +95,10 @@ def test_an_evaluation_reads_each_footer_and_row_group_once(
     files = sorted((synthetic_shards / "val").glob("*.parquet"))
     monkeypatch.undo()
     footers = {key: n for key, n in calls.items() if key[0] == "read_metadata"}
-    assert footers == {("read_metadata", str(path)): 1 for path in files}
+    # Once at most: the shard-set check's read serves the readers after it, and this process
+    # may hold it already from the trainer's (pipeline.io.shards.read_shard_footer).
+    assert set(footers) <= {("read_metadata", str(path)) for path in files}
+    assert all(n == 1 for n in footers.values()), footers
     groups = {key: n for key, n in calls.items() if key[0] == "row group"}
     expected = {
         ("row group", str(p), g) for p in files for g in range(pq.ParquetFile(p).num_row_groups)

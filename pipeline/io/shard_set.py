@@ -32,7 +32,7 @@ import pyarrow.parquet as pq
 
 from pipeline.io.digests import file_digest
 from pipeline.io.manifest import MANIFEST_NAME, MANIFEST_VERSION, SUCCESS_NAME, ShardEntry
-from pipeline.io.shards import list_shards, shard_metadata_of
+from pipeline.io.shards import list_shards, read_shard_footer, shard_metadata_of
 from schemas.frames import SCHEMA_VERSION
 
 #: How every damage below is repaired: a rerun with the same options rebuilds what is wrong.
@@ -174,7 +174,7 @@ def _checked_footer(path: Path, entry: ShardEntry, schema_version: int) -> pq.Fi
     """The shard's footer, its schema version and configuration hash checked against the
     reader's and the manifest's."""
     try:
-        footer = pq.read_metadata(path)
+        footer = read_shard_footer(path)  # the readers' own read of it, done once
         meta = shard_metadata_of(footer, path)
     except (*PARQUET_ERRORS, ValueError) as error:
         raise _fail(path, f"unreadable Parquet footer ({_one_line(error)})") from None

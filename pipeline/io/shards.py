@@ -147,10 +147,32 @@ def list_shards(shards: str | Path, splits: Sequence[str] | None = None) -> list
     return sorted(p for p in candidates if not p.name.startswith(TEMPORARY_PREFIX))
 
 
+#: Footers read by this process, by (path, size, mtime, inode): the shard-set check on opening
+#: (pipeline.io.shard_set) and the readers after it then read each footer once between them. A
+#: footer is a function of the file's bytes; a file rewritten since has another key.
+_FOOTERS: dict[tuple[Path, int, int, int], pq.FileMetaData] = {}
+#: Footers kept at most (a KITTI shard's is about 30 kB in memory).
+_FOOTERS_KEPT = 4096
+
+
+def read_shard_footer(path: str | Path) -> pq.FileMetaData:
+    """The Parquet footer of one shard file, read once while the file is unchanged."""
+    path = Path(path)
+    stat = path.stat()
+    key = (path, stat.st_size, stat.st_mtime_ns, stat.st_ino)
+    footer = _FOOTERS.get(key)
+    if footer is None:
+        footer = pq.read_metadata(path)
+        if len(_FOOTERS) >= _FOOTERS_KEPT:
+            _FOOTERS.clear()
+        _FOOTERS[key] = footer
+    return footer
+
+
 def read_shard_footers(files: Sequence[Path]) -> dict[Path, pq.FileMetaData]:
-    """path -> the Parquet footer of each shard file, read once: its row groups and its key-value
-    metadata (shard_metadata_of), for readers that then open the file with it."""
-    return {Path(path): pq.read_metadata(path) for path in files}
+    """path -> the Parquet footer of each shard file (read_shard_footer): its row groups and its
+    key-value metadata (shard_metadata_of), for readers that then open the file with it."""
+    return {Path(path): read_shard_footer(path) for path in files}
 
 
 def shard_metadata_of(footer: pq.FileMetaData, path: str | Path) -> dict[str, Any]:
