@@ -4,9 +4,10 @@ On synthetic shards (two frames a shard, so the check has many shards to look at
 time of the check a trainer does when it opens its shards (pipeline.io.shard_set.open_shard_set
 of the training and validation splits: _SUCCESS, the manifest, every size and footer) against
 the median time of one training step of the tiny preset (its data wait plus its step), both in
-this process; and `python -m pipeline verify`'s full digest check, in MB/s (the page cache warm,
-so this is the digest's speed, not the disk's). Writes bench_shard_check.json and prints the
-ratio against its target.
+this process; every repeat of the check reads the footers afresh (the trainer's first open
+does, and then its readers reuse them); and `python -m pipeline verify`'s full digest check, in
+MB/s (the page cache warm, so this is the digest's speed, not the disk's). Writes
+bench_shard_check.json and prints the ratio against its target.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from pipeline.config import PipelineConfig, ShardConfig  # noqa: E402
 from pipeline.engine import RunOptions, run_pipeline  # noqa: E402
 from pipeline.io.kitti import discover_frames  # noqa: E402
 from pipeline.io.shard_set import open_shard_set, verify_shards  # noqa: E402
+from pipeline.io.shards import forget_footers  # noqa: E402
 from scripts.bench import machine  # noqa: E402
 from scripts.bench_train import bench_preset  # noqa: E402
 
@@ -66,10 +68,13 @@ def main() -> None:
         work = Path(tmp)
         shards = build_shards(work, args.frames)
         count = len(open_shard_set(shards).files)
-        check = median_seconds(
-            lambda: (open_shard_set(shards, TRAIN_SPLITS), open_shard_set(shards, VAL_SPLITS)),
-            CHECK_REPEATS,
-        )
+
+        def trainer_check() -> None:
+            forget_footers()  # each repeat reads every footer, as a trainer's first open does
+            open_shard_set(shards, TRAIN_SPLITS)
+            open_shard_set(shards, VAL_SPLITS)
+
+        check = median_seconds(trainer_check, CHECK_REPEATS)
         holder: dict = {}
         verify = median_seconds(lambda: holder.update(r=verify_shards(shards)), VERIFY_REPEATS)
         train = bench_preset("tiny", shards, work, ["checkpoint_every=100000"])

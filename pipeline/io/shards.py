@@ -169,6 +169,11 @@ def read_shard_footer(path: str | Path) -> pq.FileMetaData:
     return footer
 
 
+def forget_footers() -> None:
+    """Drop the footers read_shard_footer keeps (a benchmark timing a first read wants this)."""
+    _FOOTERS.clear()
+
+
 def read_shard_footers(files: Sequence[Path]) -> dict[Path, pq.FileMetaData]:
     """path -> the Parquet footer of each shard file (read_shard_footer): its row groups and its
     key-value metadata (shard_metadata_of), for readers that then open the file with it."""
