@@ -50,7 +50,8 @@ from model.training.losses import compute_losses
 from model.training.plots import plot_loss_curve
 from model.training.precision import autocast, training_precision
 from model.training.validate import BAND_EPE, WHOLE_EPE, held_out_errors
-from pipeline.io.shards import list_shards, read_shard_footers
+from pipeline.io.shard_set import shard_files
+from pipeline.io.shards import read_shard_footers
 
 log = logging.getLogger("model.training.train")
 METRICS_NAME = "metrics.jsonl"
@@ -117,10 +118,10 @@ class Trainer:
             else torch.device("cpu")
         )
         self.precision = training_precision(config.precision, self.device)
-        train_files = list_shards(shards, TRAIN_SPLITS)
+        train_files = shard_files(shards, TRAIN_SPLITS)  # checked: pipeline.io.shard_set
         if not train_files:
             raise FileNotFoundError(f"no training shards under {shards}/{{train,training}}/")
-        self.val_files = list_shards(shards, VAL_SPLITS)
+        self.val_files = shard_files(shards, VAL_SPLITS)
         layout = read_pipeline_config(train_files[0])
         config = follow_shards(config, layout.grid.max_disparity, len(layout.anchors.templates))
         self.config = config
