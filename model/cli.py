@@ -13,6 +13,7 @@ import sys
 from collections.abc import Sequence
 
 from model.flags import EXIT_BAD_INPUT, NoShardsError
+from model.network.device import DeviceError
 
 #: command -> (module, one line of help), in the order of the flow.
 COMMANDS = {
@@ -45,6 +46,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)
-    except NoShardsError as error:
+    except (NoShardsError, DeviceError) as error:
         print(f"error: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT

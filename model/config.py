@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,6 +29,17 @@ RPN_LOSSES = ("focal", "sampled")
 #: truth for rows without LiDAR (Scene Flow, Virtual KITTI 2), the LiDAR disparity otherwise;
 #: "lidar" always the sparse LiDAR disparity_png; "dense" always disparity_dense_png.
 DISPARITY_TARGETS = ("auto", "lidar", "dense")
+#: Where the model runs (model.network.device): auto (a GPU when there is one), cpu, cuda, cuda:N.
+AUTO_DEVICE = "auto"
+DEVICE_PATTERN = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
+DEVICE_HELP = "auto (a GPU when there is one), cpu, cuda (this rank's GPU) or cuda:N"
+
+
+def check_device_setting(setting: str) -> str:
+    """The setting if it is one of DEVICE_PATTERN's forms; ValueError otherwise."""
+    if not DEVICE_PATTERN.match(setting):
+        raise ValueError(f"device must be {DEVICE_HELP}, got {setting!r}")
+    return setting
 
 
 @dataclass(frozen=True)
@@ -137,6 +149,7 @@ class TrainConfig:
     # Train the detector heads only (StereoObjectMatchingNet.freeze_stereo): the stereo network
     # of --init runs without gradients, a step costs a fraction of a joint one.
     freeze_stereo: bool = False
+    device: str = AUTO_DEVICE  # where training runs: DEVICE_PATTERN (model.network.device)
 
     def __post_init__(self) -> None:
         if self.lr_stage not in LEARNING_RATE_STAGES:
@@ -145,6 +158,7 @@ class TrainConfig:
             raise ValueError(f"rpn_loss must be one of {RPN_LOSSES}")
         if self.disparity_target not in DISPARITY_TARGETS:
             raise ValueError(f"disparity_target must be one of {DISPARITY_TARGETS}")
+        check_device_setting(self.device)
         if self.freeze_stereo and self.network.detection == "none":
             raise ValueError("freeze_stereo trains the detector heads: network.detection is none")
         for name in ("crop_height", "crop_width"):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from model.config import AUTO_DEVICE, DEVICE_HELP, check_device_setting
 from pipeline.io.shards import list_shards
 
 #: Exit status of a command given no usable input: no shards, a bad file (as `python -m pipeline`).
@@ -19,6 +20,19 @@ class NoShardsError(Exception):
 
 def add_checkpoint_flag(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ckpt", required=True, help="checkpoint.pt of a training run")
+
+
+def add_device_flag(parser: argparse.ArgumentParser, default: str | None = AUTO_DEVICE) -> None:
+    """--device: where the command runs (model.network.device); default None leaves it to the
+    configuration (training: TrainConfig.device)."""
+    parser.add_argument("--device", default=default, type=_device_setting, help=DEVICE_HELP)
+
+
+def _device_setting(text: str) -> str:
+    try:
+        return check_device_setting(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from error
 
 
 def add_shards_flag(parser: argparse.ArgumentParser, help: str | None = None) -> None:

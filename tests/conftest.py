@@ -52,3 +52,27 @@ def synthetic_shards(synthetic_kitti: Path, tmp_path_factory) -> Path:
     config = PipelineConfig(shards=ShardConfig(frames_per_shard=2, row_group_frames=1))
     run_pipeline(discover_frames(synthetic_kitti), out, config, RunOptions(workers=1))
     return out / "shards"
+
+
+#: A half-scale synthetic set (621 x 188 px frames, a 96 px disparity range, as the CPU recipe's):
+#: whole-frame prediction on it costs about an eighth of a full frame's, for the tests that run
+#: it twice; its near cars are still header targets (2D boxes of 25 px and more).
+SMALL_SCALE, SMALL_MAX_DISPARITY, SMALL_FRAMES = 0.5, 96, 4
+
+
+@pytest.fixture(scope="session")
+def small_synthetic_shards(tmp_path_factory) -> Path:
+    """Shards (OUT/shards) of a small half-scale synthetic set (seed 0), one frame a shard."""
+    from pipeline.config import PipelineConfig, ShardConfig, VolumeGridConfig
+    from pipeline.engine import RunOptions, run_pipeline
+    from pipeline.io.kitti import discover_frames
+    from pipeline.synthetic import generate_synthetic_kitti
+
+    root = tmp_path_factory.mktemp("small_synthetic_kitti")
+    generate_synthetic_kitti(root, num_frames=SMALL_FRAMES, seed=0, progress=False,
+                             scale=SMALL_SCALE)  # fmt: skip
+    out = tmp_path_factory.mktemp("small_synthetic_shards")
+    config = PipelineConfig(grid=VolumeGridConfig(max_disparity=SMALL_MAX_DISPARITY),
+                            shards=ShardConfig(frames_per_shard=1, row_group_frames=1))  # fmt: skip
+    run_pipeline(discover_frames(root), out, config, RunOptions(workers=1))
+    return out / "shards"

@@ -18,8 +18,8 @@ every op, factories with device="sim" included) goes through simulate(), which
   the error names the op, as CUDA's "Expected all tensors to be on the same device" does;
 - runs the op on the CPU values and wraps the results on "sim" when any input (or the device
   argument) was;
-- counts host syncs (item, float(), bool(), tolist(): aten._local_scalar_dense), which on a GPU
-  wait for the device.
+- counts host syncs (item, float(), bool(): aten._local_scalar_dense) and copies to the host
+  (.cpu()), which on a GPU wait for the device.
 
 `.numpy()` of a SimTensor raises, as it does for a CUDA tensor; `.cpu().numpy()` works. Results
 are the CPU's to the bit, so a test can compare a run on "sim" with one on the CPU exactly.
@@ -80,7 +80,8 @@ class SimTensor(torch.Tensor):
 
 
 class _Counters:
-    host_syncs = 0
+    host_syncs = 0  # scalars read on the host (item, float, bool, tolist)
+    to_host = 0  # tensors copied from the device to the host (.cpu(), .to("cpu"))
 
 
 COUNTERS = _Counters()
@@ -129,6 +130,8 @@ def simulate(func: Any, args: tuple, kwargs: dict) -> Any:
         on_sim = isinstance(args[0 if func is aten.copy_.default else 1], SimTensor)
     if func is _HOST_SYNC and on_sim:
         COUNTERS.host_syncs += 1
+    if func is aten._to_copy.default and isinstance(args[0], SimTensor) and not on_sim:
+        COUNTERS.to_host += 1
     result = func(*tree_map(_unwrap, args), **tree_map(_unwrap, kwargs))
     if not on_sim:
         return result

@@ -21,18 +21,24 @@ from torch.utils.data import DataLoader, IterableDataset
 from model.config import TINY, with_overrides
 from model.data.batch import NEGATIVE, POSITIVE
 from model.data.collate import collate
+from model.network.device import DeviceError, resolve_device
 from model.network.roi_sampling import sample_image_rois
-from model.training.train import Distributed, Trainer, init_distributed, parameter_groups
+from model.network.rpn import nms, nms_by_matrix
+from model.training.checkpoint import rng_state, saved_cuda_state, set_rng_state
+from model.training.train import Distributed, Trainer, init_distributed
 from pipeline.io.shards import list_shards
 from tests.simulated_device import COUNTERS, DeviceMismatchError, on_sim, simulated_device
 
 #: Small crops and no DataLoader workers keep each step to a fraction of a second on a CPU.
-FAST = ["crop_height=64", "crop_width=128", "num_workers=0", "batch_size=1", "val_frames=1"]
+FAST = ["crop_height=64", "crop_width=128", "num_workers=0", "batch_size=1", "val_frames=1",
+        "device=cpu"]  # fmt: skip
 #: The DDP test: steps, processes, and how long they may take before the test calls it a hang.
 DDP_STEPS, DDP_RANKS, DDP_TIMEOUT_S = 20, 2, 240
 #: The rank whose crops hold no car.
 CARLESS_RANK = 1
-XFAIL = "today's code: the CUDA path mixes devices (issue 27)"
+#: At most this many host syncs and copies to the host in a training step (one image a batch
+#: here): before issue 27, 10 syncs (a float() a loss) and 8 copies.
+HOST_SYNCS_A_STEP, COPIES_A_STEP, COPIES_AN_IMAGE = 2, 2, 2
 
 
 def without_cars(sample: dict[str, Any]) -> dict[str, Any]:
@@ -50,12 +56,7 @@ def without_cars(sample: dict[str, Any]) -> dict[str, Any]:
 
 def _trainer(config, shards: Path, out: Path, device: torch.device) -> Trainer:  # noqa: ANN001
     """A single-process Trainer whose network and optimizer live on device."""
-    trainer = Trainer(config, shards, out, Distributed())
-    trainer.network.to(device)
-    trainer.device, trainer.model = device, trainer.network
-    trainer.optimizer = torch.optim.Adam(parameter_groups(trainer.network, trainer.config),
-                                         lr=trainer.config.lr)  # fmt: skip
-    return trainer
+    return Trainer(config, shards, out, Distributed(), device)
 
 
 def _first_sample(trainer: Trainer, cars: bool = False) -> dict[str, Any]:
@@ -70,7 +71,7 @@ def _first_sample(trainer: Trainer, cars: bool = False) -> dict[str, Any]:
 
 @pytest.mark.parametrize(
     "cars",
-    [True, pytest.param(False, marks=pytest.mark.xfail(strict=True, reason=XFAIL))],
+    [True, False],
     ids=["crop-with-cars", "crop-without-cars"],
 )
 def test_training_step_on_a_device_matches_the_cpu(
@@ -87,7 +88,14 @@ def test_training_step_on_a_device_matches_the_cpu(
     with simulated_device() as device:
         trainer = _trainer(config, synthetic_shards, tmp_path, device)
         torch.manual_seed(1)
-        losses = trainer.train_step(collate([sample]))
+        syncs, copies = COUNTERS.host_syncs, COUNTERS.to_host
+        batch = collate([sample])
+        losses = trainer.train_step(batch)
+        # What waits for the GPU in a step: the header's positive count; the projections and
+        # the losses copied to the host once each, an image's top anchors and NMS matrix once.
+        assert COUNTERS.host_syncs - syncs <= HOST_SYNCS_A_STEP
+        images = len(batch["frame_id"])
+        assert COUNTERS.to_host - copies <= COPIES_A_STEP + COPIES_AN_IMAGE * images
         assert all(on_sim(p) for p in trainer.network.parameters())
         moved = [p for p in trainer.network.parameters() if p.grad is not None]
         assert moved and all(on_sim(p.grad) for p in moved)
@@ -96,7 +104,6 @@ def test_training_step_on_a_device_matches_the_cpu(
     assert (losses["rpn_box"] > 0) == cars
 
 
-@pytest.mark.xfail(strict=True, reason=XFAIL)
 def test_roi_sampling_of_a_crop_without_targets_on_a_device() -> None:
     config = TINY.network
     proposals = torch.tensor(
@@ -127,7 +134,6 @@ def test_the_simulated_device_refuses_what_cuda_refuses() -> None:
         assert on_device.cpu().numpy().tolist() == [0, 1, 2, 3]
 
 
-@pytest.mark.xfail(strict=True, reason=XFAIL)
 def test_a_car_less_batch_gives_every_trained_parameter_a_gradient(
     synthetic_shards: Path, tmp_path: Path
 ) -> None:
@@ -161,8 +167,8 @@ def _ddp_worker(rank: int, shards: str, out: str, port: int) -> None:
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
                       WORLD_SIZE=str(DDP_RANKS), LOCAL_RANK=str(rank))  # fmt: skip
     torch.set_num_threads(1)
-    place = init_distributed()
     config = with_overrides(TINY, [*FAST, "checkpoint_every=1000"])
+    place = init_distributed(config.device)
     trainer = Trainer(config, Path(shards), Path(out), place)
     if rank == CARLESS_RANK:
         trainer.loader = DataLoader(
@@ -195,7 +201,6 @@ def _spawn_with_timeout(args: tuple, timeout_s: float) -> None:
             pytest.fail(f"DDP run did not finish in {timeout_s} s: a rank hangs")
 
 
-@pytest.mark.xfail(strict=True, reason=XFAIL)
 def test_ddp_with_a_car_less_rank_trains_and_resumes_on_fewer_ranks(
     synthetic_shards: Path, tmp_path: Path
 ) -> None:
@@ -205,8 +210,13 @@ def test_ddp_with_a_car_less_rank_trains_and_resumes_on_fewer_ranks(
     ranks = [torch.load(run / f"rank{r}.pt", weights_only=True) for r in range(DDP_RANKS)]
     assert [r["steps"] for r in ranks] == [DDP_STEPS] * DDP_RANKS
     assert [r["saved_step"] for r in ranks] == [DDP_STEPS] * DDP_RANKS
+    initial = dict(Trainer(with_overrides(TINY, FAST), synthetic_shards, tmp_path,
+                           Distributed()).network.named_parameters())  # fmt: skip
+    moved = 0
     for name, value in ranks[0]["parameters"].items():
         torch.testing.assert_close(value, ranks[1]["parameters"][name], rtol=0, atol=0)
+        moved += int(not torch.equal(value, initial[name].detach()))
+    assert moved > 0  # the steps changed parameters, identically on both ranks
     metrics = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert [m["step"] for m in metrics] == list(range(1, DDP_STEPS + 1))
     # Resume the two-rank run on one process: it continues from step 20 with the same weights.
@@ -224,12 +234,19 @@ def test_ddp_with_a_car_less_rank_trains_and_resumes_on_fewer_ranks(
 
 
 # ------------------------------------------------------------------------------- prediction
+#: Prediction settings that keep a whole frame's cost down: fewer proposals, no footprint fit
+#: (host-side numpy of the detections, whatever the device).
+LEAN = ["network.test_pre_nms_proposals=1000", "network.test_proposals=64",
+        "network.footprint_from_disparity=false"]  # fmt: skip
+
+
 @pytest.fixture(scope="module")
-def checkpoint(synthetic_shards: Path, tmp_path_factory) -> Path:
-    """A two-step training run's checkpoint (the detector on, so that prediction writes boxes)."""
+def checkpoint(small_synthetic_shards: Path, tmp_path_factory) -> Path:
+    """A two-step training run's checkpoint on the small synthetic set (the detector on)."""
     torch.set_num_threads(2)
     out = tmp_path_factory.mktemp("device_run")
-    trainer = Trainer(with_overrides(TINY, FAST), synthetic_shards, out, Distributed())
+    config = with_overrides(TINY, [*FAST, "crop_height=32", "crop_width=64"])
+    trainer = Trainer(config, small_synthetic_shards, out, Distributed())
     trainer.fit(max_steps=2, progress=False)
     return out / "checkpoint.pt"
 
@@ -239,34 +256,35 @@ def _files(folder: Path) -> dict[str, bytes]:
             for p in sorted(folder.rglob("*")) if p.is_file()}  # fmt: skip
 
 
-@pytest.mark.xfail(strict=True, reason=XFAIL)
 def test_prediction_on_a_device_writes_the_cpu_files(
-    checkpoint: Path, synthetic_shards: Path, tmp_path: Path
+    checkpoint: Path, small_synthetic_shards: Path, tmp_path: Path
 ) -> None:
     from model.prediction.predict import predict
 
-    files = list_shards(synthetic_shards, ["val"])[:1]
-    predict(checkpoint, files, tmp_path / "cpu", [], device=torch.device("cpu"))
+    files = list_shards(small_synthetic_shards, ["val"])[:1]
+    predict(checkpoint, files, tmp_path / "cpu", LEAN, device=torch.device("cpu"))
     with simulated_device() as device:
-        predict(checkpoint, files, tmp_path / "sim", [], device=device)
+        predict(checkpoint, files, tmp_path / "sim", LEAN, device=device)
     expected, got = _files(tmp_path / "cpu"), _files(tmp_path / "sim")
     assert sorted(got) == sorted(expected) and any(k.startswith("data/") for k in got)
     assert got == expected
+    assert any(text.strip() for k, text in got.items() if k.startswith("data/"))  # boxes written
 
 
-@pytest.mark.xfail(strict=True, reason=XFAIL)
-def test_diagnosis_on_a_device_matches_the_cpu(checkpoint: Path, synthetic_shards: Path) -> None:
+def test_diagnosis_on_a_device_matches_the_cpu(
+    checkpoint: Path, small_synthetic_shards: Path
+) -> None:
     from model.evaluation.diagnose import diagnose
 
-    files = list_shards(synthetic_shards, ["val"])[:1]
-    expected = diagnose(checkpoint, files, max_frames=1, device=torch.device("cpu"))
+    files = list_shards(small_synthetic_shards, ["val"])[:1]
+    expected = diagnose(checkpoint, files, LEAN, max_frames=1, device=torch.device("cpu"))
     with simulated_device() as device:
-        got = diagnose(checkpoint, files, max_frames=1, device=device)
+        got = diagnose(checkpoint, files, LEAN, max_frames=1, device=device)
     assert got == expected and got["frames"] == 1
+    assert got["proposal_recall"]["all"]["objects"] > 0  # the oracle passes ran too
 
 
 # ------------------------------------------------------------------------------------- bf16
-@pytest.mark.xfail(strict=True, reason=XFAIL)
 def test_float32_islands_under_bf16_autocast(synthetic_shards: Path, tmp_path: Path) -> None:
     """Under bf16 autocast (CPU autocast here, the same policy as CUDA's for convolutions and
     linear layers): the aggregated costs' running sum, the RPN's output convolutions and the
@@ -296,3 +314,53 @@ def test_float32_islands_under_bf16_autocast(synthetic_shards: Path, tmp_path: P
         hook.remove()
     assert all(cost.dtype == torch.float32 for cost in costs)
     assert dtypes == dict.fromkeys(dtypes, torch.float32) and len(dtypes) == len(hooks)
+
+
+# --------------------------------------------------------------------- settings, parts, RNG
+def test_the_device_setting() -> None:
+    assert resolve_device("cpu") == torch.device("cpu")
+    expected = torch.device("cuda", 0) if torch.cuda.is_available() else torch.device("cpu")
+    assert resolve_device("auto") == expected
+    if not torch.cuda.is_available():
+        with pytest.raises(DeviceError, match="CUDA is not available"):
+            resolve_device("cuda:1")
+    with pytest.raises(ValueError, match="device must be"):
+        with_overrides(TINY, ["device=gpu"])
+
+
+def test_asking_for_a_missing_gpu_is_one_clear_error(
+    synthetic_shards: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from model.cli import main
+
+    args = ["--ckpt", str(tmp_path / "none.pt"), "--shards", str(synthetic_shards)]
+    # A GPU this machine lacks (none here; on a GPU machine, the 100th).
+    assert main(["predict", *args, "--out", str(tmp_path / "p"), "--device", "cuda:99"]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith("error: device") and ("not available" in error or "GPU(s)" in error)
+    with pytest.raises(SystemExit):
+        main(["diagnose", *args, "--device", "gpu0"])  # argparse: not a device setting
+    assert "device must be" in capsys.readouterr().err
+
+
+def test_nms_by_matrix_keeps_the_greedy_boxes() -> None:
+    generator = torch.Generator().manual_seed(0)
+    low = torch.rand(600, 3, generator=generator) * torch.tensor([200.0, 60.0, 40.0])
+    boxes = torch.cat([low, low + 4 + torch.rand(600, 3, generator=generator) * 30], dim=1)
+    for threshold, keep in ((0.7, 100), (0.3, 600), (0.0, 5)):
+        expected = nms(boxes, threshold, keep)
+        assert torch.equal(nms_by_matrix(boxes, threshold, keep), expected)
+    assert len(nms_by_matrix(boxes[:0], 0.7, 10)) == 0
+
+
+def test_a_resume_on_fewer_gpus_than_saved_restores_the_first_ones_state() -> None:
+    """Checkpoints from before this fix hold every GPU's generator state (a list); one takes its
+    own GPU's, or the first one's when it saved fewer, never failing as set_rng_state_all did."""
+    states = [torch.full((8,), n, dtype=torch.uint8) for n in range(2)]
+    assert torch.equal(saved_cuda_state({"cuda": states}, 1), states[1])
+    assert torch.equal(saved_cuda_state({"cuda": states}, 3), states[0])
+    assert torch.equal(saved_cuda_state({"cuda": states[1]}, 0), states[1])
+    assert saved_cuda_state({}, 0) is None
+    state = rng_state(torch.device("cpu"))
+    assert "cuda" not in state  # a CPU run saves no GPU state
+    set_rng_state({**state, "cuda": states}, torch.device("cpu"))  # a GPU run's, on a CPU

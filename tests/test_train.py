@@ -1,22 +1,21 @@
-"""The training loop: checkpoint resume is exact, two-process DDP stays in step, a run's outputs."""
+"""The training loop: checkpoint resume is exact, a run's outputs, a frozen stereo network (DDP:
+tests/test_device.py)."""
 
 from __future__ import annotations
 
 import json
-import os
-import socket
 from pathlib import Path
 
 import pytest
 import torch
-import torch.multiprocessing as mp
 
 from model.config import TINY, with_overrides
 from model.data.collate import collate
-from model.training.train import METRICS_NAME, Distributed, Trainer, init_distributed, main
+from model.training.train import METRICS_NAME, Distributed, Trainer, main
 
 #: Small crops and no DataLoader workers keep each step to a fraction of a second on a CPU.
-FAST = ["crop_height=64", "crop_width=128", "num_workers=0", "batch_size=1", "val_frames=1"]
+FAST = ["crop_height=64", "crop_width=128", "num_workers=0", "batch_size=1", "val_frames=1",
+        "device=cpu"]  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -48,40 +47,6 @@ def test_resumed_checkpoint_reproduces_the_next_step(shards: Path, tmp_path: Pat
     assert sorted(got) == [3, 4]
     assert got[3] == pytest.approx(expected[3], rel=1e-6)
     assert got[4] == pytest.approx(expected[4], rel=1e-6)
-
-
-def _free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
-def _ddp_worker(rank: int, shards: str, out: str, port: int) -> None:
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
-                      WORLD_SIZE="2", LOCAL_RANK=str(rank))  # fmt: skip
-    torch.set_num_threads(1)
-    place = init_distributed()
-    config = with_overrides(TINY, FAST)
-    trainer = Trainer(config, Path(shards), Path(out), place)
-    trainer.dataset.set_epoch(0)
-    trainer.train_step(collate([next(iter(trainer.dataset))]))
-    # Parameters, not buffers: BatchNorm running statistics are each rank's own until the next
-    # forward, where DDP broadcasts rank 0's.
-    parameters = {name: p.detach() for name, p in trainer.network.named_parameters()}
-    torch.save(parameters, Path(out) / f"rank{rank}.pt")
-    torch.distributed.destroy_process_group()
-
-
-def test_two_process_ddp_keeps_parameters_identical(shards: Path, tmp_path: Path) -> None:
-    mp.spawn(_ddp_worker, args=(str(shards), str(tmp_path), _free_port()), nprocs=2)
-    first = torch.load(tmp_path / "rank0.pt", weights_only=True)
-    second = torch.load(tmp_path / "rank1.pt", weights_only=True)
-    initial = Trainer(with_overrides(TINY, FAST), shards, tmp_path, Distributed()).network
-    moved = 0
-    for name, value in first.items():
-        torch.testing.assert_close(value, second[name], rtol=0, atol=0)
-        moved += int(not torch.equal(value, dict(initial.named_parameters())[name].detach()))
-    assert moved > 0  # the step changed parameters, identically on both ranks
 
 
 def test_a_short_run_writes_its_outputs(shards: Path, tmp_path: Path) -> None:

@@ -74,10 +74,11 @@ def collate(samples: list[dict[str, Any]]) -> Batch:
     return batch
 
 
-def make_loader(dataset: ShardDataset, config: TrainConfig) -> DataLoader:
+def make_loader(dataset: ShardDataset, config: TrainConfig, pin_memory: bool = False) -> DataLoader:
     """The DataLoader of a rank: config.batch_size (which the dataset's worker split must share),
-    collate, config.num_workers persistent workers, pinned memory on CUDA, and in training the
-    last partial batch dropped (the same batch count on every rank either way)."""
+    collate, config.num_workers persistent workers, pinned memory where asked (training on CUDA:
+    host-to-GPU copies then overlap the step), and in training the last partial batch dropped
+    (the same batch count on every rank either way)."""
     if config.batch_size != dataset.config.batch_size:
         raise ValueError(
             f"batch_size {config.batch_size} differs from the dataset's "
@@ -88,7 +89,7 @@ def make_loader(dataset: ShardDataset, config: TrainConfig) -> DataLoader:
         batch_size=config.batch_size,
         collate_fn=collate,
         num_workers=config.num_workers,
-        pin_memory=torch.cuda.is_available(),
+        pin_memory=pin_memory,
         drop_last=dataset.train,
         persistent_workers=config.num_workers > 0,
     )

@@ -33,13 +33,16 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from model.data.batch import to_device
 from model.data.collate import collate
 from model.data.rows import read_frames
-from model.flags import add_checkpoint_flag, add_split_flags, split_shard_files
+from model.flags import add_checkpoint_flag, add_device_flag, add_split_flags, split_shard_files
 from model.metrics.detections import ScoredLabels
 from model.metrics.kitti_ap import evaluate_kitti
 from model.metrics.rotated_iou import iou_3d
+from model.network.device import autocast, resolve_device
 from model.prediction.predict import (
+    CPU,
     Detections,
     frame_results,
     load_trained_network,
@@ -84,6 +87,11 @@ def densified(disparity: torch.Tensor) -> torch.Tensor:
     return torch.from_numpy(np.stack(out)).to(disparity)
 
 
+def _host(tensor: torch.Tensor) -> np.ndarray:
+    """A tensor on any device as a float64 array on the host."""
+    return tensor.detach().double().cpu().numpy()
+
+
 def _rect_boxes(center_uvd: np.ndarray, size: np.ndarray, yaw: np.ndarray, calib) -> np.ndarray:
     """(N, 3) (u, v, d) px centres, (N, 3) sizes m, (N,) yaw -> (N, 7) rect boxes (x, y, z, h, w,
     l, rotation_y), location at the bottom-face centre."""
@@ -108,56 +116,59 @@ def diagnose(
     shard_files: Sequence[Path],
     overrides: Sequence[str] = (),
     max_frames: int | None = None,
+    device: torch.device = CPU,
 ) -> dict:
-    """The module docstring's figures for the frames of shard_files, as a JSON-ready dict."""
+    """The module docstring's figures for the frames of shard_files, as a JSON-ready dict; the
+    network on device (bf16 autocast on CUDA, model.network.device)."""
     footers = read_shard_footers(shard_files)
-    trained = load_trained_network(checkpoint, footers, overrides)
+    trained = load_trained_network(checkpoint, footers, overrides, device)
     network, config, pipeline_config = trained.network, trained.config, trained.pipeline_config
     if config.network.detection != "rpn+header":
         raise ValueError(f"{checkpoint}: network.detection is {config.network.detection!r}")
     object_type = pipeline_config.anchors.templates[0].object_type
     tally = _Tally()
     rows = list(read_frames(footers))[:max_frames]
-    for row, truth in tqdm(rows, unit="frame", disable=not sys.stderr.isatty()):
-        batch = collate([whole_frame_sample(row, pipeline_config)])
-        calib = truth.calib
-        tally.ground_truth[row.frame_id] = truth.labels
-        targets = batch["objects_box"][0][batch["objects_valid"][0]]
-        centre = batch["objects_center"][0][batch["objects_valid"][0]].double().numpy()
-        size = batch["objects_size"][0][batch["objects_valid"][0]].double().numpy()
-        yaw = batch["objects_yaw"][0][batch["objects_valid"][0]].double().numpy()
-        truth = _rect_boxes(centre, size, yaw, calib)
-        guides = {"estimated": None, "lidar": densified(batch["disparity"])}
-        stereo = network.stereo(batch)  # one stereo pass feeds the four detector passes
-        for guide, disparity in guides.items():
-            outputs = network.detect(batch, stereo, roi_disparity=disparity)
-            if guide == "estimated":
-                proposals = outputs["proposals"][0]
-                iou = pairwise_iou(proposals, targets).numpy() if len(targets) else None
-                best = (
-                    iou.max(axis=0)
-                    if iou is not None and len(proposals)
-                    else np.zeros(len(targets))
-                )
-                for n, value in enumerate(best):
-                    depth = truth[n, 2]
-                    tally.recall[depth_bin(depth)].append(float(value))
-                    tally.recall["all"].append(float(value))
-            detections = Detections(*(outputs[k][: len(outputs["rois"][0])].double().numpy()
-                                      for k in ("header_center", "header_size",
-                                                "header_rotation_y", "header_score")))  # fmt: skip
-            estimate = outputs["disparity"][0, : row.height, : row.width].double().numpy()
-            labels, scores = frame_results(detections, estimate, calib, object_type,
-                                           config.network)  # fmt: skip
-            tally.detections[guide][row.frame_id] = ScoredLabels(labels, scores)
-            if len(targets):
-                oracle = network.detect(batch, stereo, rois=[targets], roi_disparity=disparity)
-                boxes = _rect_boxes(*(oracle[k].double().numpy() for k in ("header_center",
-                                    "header_size", "header_rotation_y")), calib)  # fmt: skip
-                tally.oracle_iou[guide] += np.diag(iou_3d(boxes, truth)).tolist()
-                # Modulo pi, as the header codes it (a box turned by pi is the same box).
-                error = np.abs(wrap_angle(2 * (boxes[:, 6] - truth[:, 6]))) / 2
-                tally.oracle_yaw[guide] += error.tolist()
+    with autocast(device):
+        for row, truth in tqdm(rows, unit="frame", disable=not sys.stderr.isatty()):
+            batch = to_device(collate([whole_frame_sample(row, pipeline_config)]), device)
+            calib = truth.calib
+            tally.ground_truth[row.frame_id] = truth.labels
+            targets = batch["objects_box"][0][batch["objects_valid"][0]]
+            centre = _host(batch["objects_center"][0][batch["objects_valid"][0]])
+            size = _host(batch["objects_size"][0][batch["objects_valid"][0]])
+            yaw = _host(batch["objects_yaw"][0][batch["objects_valid"][0]])
+            truth = _rect_boxes(centre, size, yaw, calib)
+            guides = {"estimated": None, "lidar": densified(batch["disparity"])}
+            stereo = network.stereo(batch)  # one stereo pass feeds the four detector passes
+            for guide, disparity in guides.items():
+                outputs = network.detect(batch, stereo, roi_disparity=disparity)
+                if guide == "estimated":
+                    proposals = outputs["proposals"][0]
+                    iou = pairwise_iou(proposals, targets).cpu().numpy() if len(targets) else None
+                    best = (
+                        iou.max(axis=0)
+                        if iou is not None and len(proposals)
+                        else np.zeros(len(targets))
+                    )
+                    for n, value in enumerate(best):
+                        depth = truth[n, 2]
+                        tally.recall[depth_bin(depth)].append(float(value))
+                        tally.recall["all"].append(float(value))
+                kept = len(outputs["rois"][0])
+                columns = ("header_center", "header_size", "header_rotation_y", "header_score")
+                detections = Detections(*(_host(outputs[k][:kept]) for k in columns))
+                estimate = _host(outputs["disparity"][0, : row.height, : row.width])
+                labels, scores = frame_results(detections, estimate, calib, object_type,
+                                               config.network)  # fmt: skip
+                tally.detections[guide][row.frame_id] = ScoredLabels(labels, scores)
+                if len(targets):
+                    oracle = network.detect(batch, stereo, rois=[targets], roi_disparity=disparity)
+                    boxes = _rect_boxes(*(_host(oracle[k]) for k in ("header_center",
+                                          "header_size", "header_rotation_y")), calib)  # fmt: skip
+                    tally.oracle_iou[guide] += np.diag(iou_3d(boxes, truth)).tolist()
+                    # Modulo pi, as the header codes it (a box turned by pi is the same box).
+                    error = np.abs(wrap_angle(2 * (boxes[:, 6] - truth[:, 6]))) / 2
+                    tally.oracle_yaw[guide] += error.tolist()
     return _summary(tally, len(rows))
 
 
@@ -222,12 +233,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_split_flags(parser)
     parser.add_argument("--json", help="also write the figures to this JSON file")
     parser.add_argument("--frames", type=int, help="diagnose only the first N frames")
+    add_device_flag(parser)
     parser.add_argument("overrides", nargs="*", help="settings as key=value")
 
 
 def run(args: argparse.Namespace) -> int:
     files = split_shard_files(args)
-    summary = diagnose(Path(args.ckpt), files, args.overrides, args.frames)
+    device = resolve_device(args.device)
+    summary = diagnose(Path(args.ckpt), files, args.overrides, args.frames, device)
     print(format_table(summary))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -25,9 +25,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from model.evaluation.figures import write_figures
-from model.flags import add_checkpoint_flag, add_split_flags
+from model.flags import add_checkpoint_flag, add_device_flag, add_split_flags
 from model.metrics.boundary import BAND_PX, masked_truth, outline_band
 from model.metrics.depth import (
     MAX_DEPTH_M,
@@ -38,7 +39,8 @@ from model.metrics.depth import (
 from model.metrics.detections import read_results
 from model.metrics.disparity import disparity_metrics
 from model.metrics.kitti_ap import evaluate_kitti
-from model.prediction.predict import DENSE_TRUTH_FOLDER, predict, read_frames_index
+from model.network.device import resolve_device
+from model.prediction.predict import CPU, DENSE_TRUTH_FOLDER, predict, read_frames_index
 from pipeline.io.labels import read_labels
 from pipeline.io.png import decode_disparity_png
 from pipeline.io.refs import VKITTI2
@@ -241,12 +243,13 @@ def write_report(out_dir: Path, title: str, rows: dict[str, dict[str, Any]],
 
 
 def evaluate_checkpoint(checkpoint: Path, shards: Path, out_dir: Path, split: str = "val",
-                        overrides: Sequence[str] = ()) -> dict[str, Any]:  # fmt: skip
-    """Predict a split with a checkpoint into out_dir and score it."""
+                        overrides: Sequence[str] = (),
+                        device: torch.device = CPU) -> dict[str, Any]:  # fmt: skip
+    """Predict a split with a checkpoint into out_dir (the network on device) and score it."""
     files = list_shards(shards, [split])
     if not files:
         raise FileNotFoundError(f"no shards in {shards / split}")
-    predict(checkpoint, files, out_dir, list(overrides))
+    predict(checkpoint, files, out_dir, list(overrides), device)
     index = read_frames_index(out_dir)  # what scoring needs of the shards, read by predict
     classes, records = index["object_types"], index["frames"]
     calibrations = {frame: (r["fu"], r["baseline"]) for frame, r in records.items()}
@@ -270,13 +273,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_checkpoint_flag(parser)
     add_split_flags(parser)
     parser.add_argument("--out", required=True)
+    add_device_flag(parser)
     parser.add_argument("overrides", nargs="*", help="prediction settings as key=value")
 
 
 def run(args: argparse.Namespace) -> int:
     out_dir = Path(args.out)
     scores = evaluate_checkpoint(Path(args.ckpt), Path(args.shards), out_dir, args.split,
-                                 args.overrides)  # fmt: skip
+                                 args.overrides, resolve_device(args.device))  # fmt: skip
     figures = [Path(p) for p in scores["figures"]]
     path = write_report(out_dir, f"Evaluation of {args.ckpt}", {"this model": scores},
                         figures=figures)  # fmt: skip

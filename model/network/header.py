@@ -33,6 +33,7 @@ import torch
 from torch import nn
 
 from model.config import NetworkConfig
+from model.network.device import float32
 from model.network.roi import RoISamples, occupancy
 from pipeline.config import PipelineConfig
 from pipeline.geometry.calibration import Calibration
@@ -116,6 +117,14 @@ def roi_shape_features(boxes: torch.Tensor, camera: torch.Tensor) -> torch.Tenso
     )
 
 
+def _last_in_float32(layers: nn.Sequential, inputs: torch.Tensor) -> torch.Tensor:
+    """layers(inputs) with the last layer, whose outputs are the predictions, in float32 also
+    under autocast (bf16 keeps 8 significant bits: values rounded by up to 0.4 %)."""
+    hidden = layers[:-1](inputs)
+    with float32(hidden):
+        return layers[-1](hidden.float())
+
+
 class HeaderNetwork(nn.Module):
     """Fusion, three 3D convolutions (two of stride 2), pooling and two linear layers."""
 
@@ -158,16 +167,15 @@ class HeaderNetwork(nn.Module):
     ) -> dict[str, torch.Tensor]:
         """samples of N RoIs, boxes (N, 6) px, camera (N, 4) of roi_camera -> the predictions
         of the module docstring."""
+        # No RoI (N = 0) runs the same layers on an empty batch: every parameter stays on the
+        # loss's graph (zero gradients), which DDP needs of every rank.
         features = samples.features
-        if not len(features):
-            out = features.new_zeros(0, HEADER_OUTPUTS)
-        else:
-            if self.fuse is not None:
-                features = self.fuse(features, _guide(samples, self.fusion, self.size))
-            out = self.body(features).float()  # float32 also under autocast
-            if self.yaw is not None:
-                yaw = self.yaw(roi_shape_features(boxes.detach(), camera)).float()
-                out = torch.cat([out[:, : 1 + YAW_SIN], yaw], dim=1)
+        if self.fuse is not None:
+            features = self.fuse(features, _guide(samples, self.fusion, self.size))
+        out = _last_in_float32(self.body, features)
+        if self.yaw is not None:
+            yaw = _last_in_float32(self.yaw, roi_shape_features(boxes.detach(), camera))
+            out = torch.cat([out[:, : 1 + YAW_SIN], yaw], dim=1)
         codes, logits = out[:, CODE], out[:, CONFIDENCE]
         centre, size, rotation_y = decode_objects(
             codes.detach(), boxes.detach().float(), self.reference_size

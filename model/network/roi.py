@@ -175,7 +175,9 @@ def roi_select(
         if boxes.ndim != 2 or boxes.shape[1] != BOX_COLUMNS:
             raise ValueError(f"rois[{b}] must be (N, {BOX_COLUMNS}), got {tuple(boxes.shape)}")
         boxes = boxes.detach().to(dtype)
-        parts.append((sample_volume(volume[b], boxes, size, mode, grid),
+        # Cast once an image (a no-op for a float32 volume): under autocast the bf16 volume's
+        # float32 copy is kept for backward, once rather than once a cubic offset.
+        parts.append((sample_volume(volume[b].to(dtype), boxes, size, mode, grid),
                       sample_disparity(disparity[b].detach(), boxes, size)))  # fmt: skip
     raw = torch.cat([p[0] for p in parts])
     estimate = torch.cat([p[1] for p in parts])

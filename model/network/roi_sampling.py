@@ -80,7 +80,8 @@ def sample_image_rois(
         best_iou, best = iou.max(dim=1)
     else:
         best_iou = candidates.new_zeros(len(candidates))
-        best = torch.full((len(candidates),), NEGATIVE_ROI, dtype=torch.int64)
+        best = torch.full((len(candidates),), NEGATIVE_ROI, dtype=torch.int64,
+                          device=candidates.device)  # fmt: skip
     positive = torch.nonzero(best_iou >= config.header_positive_iou)[:, 0]
     negative = torch.nonzero(best_iou < config.header_negative_iou)[:, 0]
     positive = _pick(positive, int(config.header_rois * config.header_positive_fraction))

@@ -28,6 +28,7 @@ import torch
 from torch import nn
 
 from model.config import NetworkConfig
+from model.network.device import float32
 from pipeline.config import PipelineConfig, VolumeGridConfig
 from pipeline.geometry.anchors import AnchorGrid, AnchorIndex
 from pipeline.geometry.calibration import Calibration
@@ -86,8 +87,12 @@ class RPNHead(nn.Module):
         (B, T, D, Hs, Ws, 6) float32 (du, dv, dd, lu, lv, ld) of pipeline.geometry.uvd.encode."""
         hidden = self.conv(volume)
         batch, _, depth, rows, cols = volume.shape
-        deltas = self.deltas(hidden).view(batch, self.templates, BOX_COLUMNS, depth, rows, cols)
-        return self.objectness(hidden), deltas.permute(0, 1, 3, 4, 5, 2)
+        # The output convolutions in float32 also under autocast: a bf16 delta is rounded by up
+        # to 0.4 %, a bf16 logit near the prior's -4.6 by up to 0.016.
+        with float32(hidden):
+            hidden = hidden.float()
+            deltas = self.deltas(hidden).view(batch, self.templates, BOX_COLUMNS, depth, rows, cols)
+            return self.objectness(hidden), deltas.permute(0, 1, 3, 4, 5, 2)
 
 
 @dataclass(frozen=True, eq=False)
@@ -168,10 +173,18 @@ def crop_anchor_grids(
                          config) for p2, p3 in zip(P2, P3, strict=True)]  # fmt: skip
 
 
+#: Rows of the suppression matrix computed at once on a GPU (nms_by_matrix): a block of 512 x
+#: 8,000 boxes (the test-time pre-NMS count of the tiny preset) is about 50 MB a float array.
+NMS_BLOCK_ROWS = 512
+
+
 def nms(boxes: torch.Tensor, threshold: float, keep: int) -> torch.Tensor:
     """boxes (n, 6) padded px, sorted best first -> (m,) int64 indices of at most `keep` boxes:
-    greedy, dropping each box whose IoU with a kept one exceeds threshold. Each kept box is
-    compared with the boxes still alive only, so the cost is O(n * keep), not O(n^2)."""
+    greedy, dropping each box whose IoU with a kept one exceeds threshold. On the CPU each kept
+    box is compared with the boxes still alive only, so the cost is O(n * keep), not O(n^2); on
+    a GPU, nms_by_matrix (the same boxes kept)."""
+    if boxes.device.type != "cpu":
+        return nms_by_matrix(boxes, threshold, keep)
     array = boxes.detach().float().cpu().numpy()
     alive = np.ones(len(array), dtype=bool)
     kept: list[int] = []
@@ -185,6 +198,25 @@ def nms(boxes: torch.Tensor, threshold: float, keep: int) -> torch.Tensor:
         if len(rest):
             iou = pairwise_iou(array[best : best + 1], array[rest])[0]
             alive[rest[iou > threshold]] = False
+    return torch.as_tensor(kept, dtype=torch.int64, device=boxes.device)
+
+
+def nms_by_matrix(boxes: torch.Tensor, threshold: float, keep: int) -> torch.Tensor:
+    """nms for boxes on a GPU: which box suppresses which (IoU > threshold, an (n, n) bool
+    matrix) computed there in blocks of NMS_BLOCK_ROWS rows and copied to the host once, then the
+    greedy pass over it on the host; rather than a host round trip for every kept box."""
+    boxes = boxes.detach().float()
+    suppresses = torch.cat(
+        [pairwise_iou(boxes[start : start + NMS_BLOCK_ROWS], boxes) > threshold
+         for start in range(0, len(boxes), NMS_BLOCK_ROWS)]
+    ).cpu().numpy() if len(boxes) else np.zeros((0, 0), dtype=bool)  # fmt: skip
+    alive = np.ones(len(boxes), dtype=bool)
+    kept: list[int] = []
+    while len(kept) < keep and alive.any():
+        best = int(alive.argmax())  # the best box still alive (boxes are sorted best first)
+        kept.append(best)
+        alive &= ~suppresses[best]
+        alive[best] = False
     return torch.as_tensor(kept, dtype=torch.int64, device=boxes.device)
 
 
@@ -219,13 +251,13 @@ def propose(
         top_scores, top = scores.topk(count)
         above = top_scores.sigmoid() >= config.proposal_min_score
         top_scores, top = top_scores[above], top[above]
-        anchors = torch.as_tensor(grid.boxes(top.cpu().numpy()), dtype=torch.float32)
+        anchors = torch.as_tensor(grid.boxes(top.cpu().numpy()), dtype=torch.float32,
+                                  device=deltas.device)  # fmt: skip
         has_box = ~torch.isnan(anchors).any(dim=1)
         top_scores, top, anchors = top_scores[has_box], top[has_box], anchors[has_box]
         chosen = deltas[b].reshape(-1, BOX_COLUMNS)[top]
         chosen = torch.cat([chosen[:, :3], chosen[:, 3:].clamp(max=MAX_LOG_DELTA)], dim=1)
-        boxes = pad_disparity(decode(chosen, anchors.to(deltas.device)),
-                              grid.grid.disparity_stride)  # fmt: skip
+        boxes = pad_disparity(decode(chosen, anchors), grid.grid.disparity_stride)
         kept = nms(boxes, config.nms_iou, kept_count)
         boxes_out.append(boxes[kept])
         scores_out.append(top_scores[kept])

@@ -34,6 +34,7 @@ import torch.nn.functional as F  # noqa: N812 - PyTorch's own spelling
 from torch import nn
 
 from model.config import NetworkConfig
+from model.network.device import float32
 from model.network.header import HeaderNetwork, roi_camera
 from model.network.roi import roi_select
 from model.network.roi_sampling import sample_rois
@@ -214,7 +215,7 @@ class CostRegularization(nn.Module):
             out, pre, post = hourglass(out, pre1, post)
             pre1 = pre if n == 0 else pre1  # PSMNet feeds the first hourglass's pre to all
             out = out + cost0
-            cost = classifier(out)
+            cost = classifier(out).float()  # the running sum in float32 also under autocast
             costs.append(cost + costs[-1] if costs else cost)
         return out, costs
 
@@ -242,7 +243,7 @@ class DisparityRegression(nn.Module):
         """cost (B, 1, D, Hs, Ws) -> disparity (B, H, W) float32 px, the expectation of d under
         softmax over max_disparity levels d = 0, 1, ... px (in float32, also under autocast: a
         bfloat16 disparity would be off by up to 0.5 px at 128 px)."""
-        with torch.autocast(cost.device.type, enabled=False):
+        with float32(cost):
             upsampled = torch.einsum("bkhw,dk->bdhw", cost[:, 0].float(), self.level_weights)
             upsampled = F.interpolate(
                 upsampled, (height, width), mode="bilinear", align_corners=False
@@ -399,12 +400,13 @@ class StereoObjectMatchingNet(nn.Module):
         outputs = dict(stereo)
         source = outputs["detection_source"]
         height, width = batch["left"].shape[-2:]
+        # The projections on the host, copied there once for the three users below.
+        P2, P3 = torch.stack([batch["P2"], batch["P3"]]).detach().cpu()
         if self.config.voxel_geometry:
-            geometry = voxel_geometry(batch["P2"], batch["P3"], tuple(source.shape[2:]),
-                                      self.pipeline_config.grid)  # fmt: skip
+            geometry = voxel_geometry(P2, P3, tuple(source.shape[2:]), self.pipeline_config.grid)
             source = torch.cat([source, geometry.to(source)], dim=1)
         logits, deltas = self.rpn(source)
-        grids = crop_anchor_grids(batch["P2"], batch["P3"], height, width, self.pipeline_config)
+        grids = crop_anchor_grids(P2, P3, height, width, self.pipeline_config)
         proposals, scores = propose(logits, deltas, grids, self.config, training=self.training)
         outputs.update(rpn_logits=logits, rpn_deltas=deltas, proposals=proposals,
                        proposal_scores=scores)  # fmt: skip
@@ -421,6 +423,6 @@ class StereoObjectMatchingNet(nn.Module):
         samples = roi_select(source, guide.detach(), rois, self.config,
                              self.pipeline_config.grid)  # fmt: skip
         outputs["rois"] = rois
-        camera = roi_camera(batch["P2"], batch["P3"], [len(r) for r in rois])
+        camera = roi_camera(P2, P3, [len(r) for r in rois])
         outputs.update(self.header(samples, torch.cat(rois), camera.to(source.device)))
         return outputs

@@ -41,7 +41,8 @@ from model.data.collate import collate
 from model.data.dataset import check_shards
 from model.data.rows import FrameRow, read_frames
 from model.data.samples import make_sample
-from model.flags import add_checkpoint_flag, add_split_flags, split_shard_files
+from model.flags import add_checkpoint_flag, add_device_flag, add_split_flags, split_shard_files
+from model.network.device import autocast, prepare, resolve_device
 from model.network.stereo_net import INPUT_MULTIPLE, StereoObjectMatchingNet
 from model.prediction.footprint_fit import fit_box
 from model.prediction.object_depth import centre_disparity, inner_boxes, surface_disparity
@@ -73,6 +74,8 @@ MIN_SCORE = 0.0
 DENSE_TRUTH_FOLDER = "gt_dense_disparity"
 #: KITTI result files give -1 for the truncation and occlusion they do not estimate.
 UNKNOWN = -1
+#: Where prediction runs when a caller names no device (the command line's default is "auto").
+CPU = torch.device("cpu")
 
 
 @dataclass(frozen=True)
@@ -215,15 +218,19 @@ class TrainedNetwork:
 
 
 def load_trained_network(
-    checkpoint: Path, footers: Mapping[Path, Any], overrides: Sequence[str]
+    checkpoint: Path,
+    footers: Mapping[Path, Any],
+    overrides: Sequence[str],
+    device: torch.device = CPU,
 ) -> TrainedNetwork:
-    """The network of a checkpoint, for the shards of footers (read_shard_footers)."""
+    """The network of a checkpoint, for the shards of footers (read_shard_footers), on device."""
     payload = load_checkpoint(checkpoint)
     config = with_overrides(TrainConfig.from_dict(payload["config"]), list(overrides))
     pipeline_config = check_shards(footers, config)
     network = StereoObjectMatchingNet(config.network, pipeline_config)
     network.load_state_dict(payload["model"])
-    network.eval()
+    prepare(device)
+    network.to(device).eval()
     return TrainedNetwork(network, config, pipeline_config)
 
 
@@ -234,11 +241,16 @@ def _frame_record(row: FrameRow, calib: Calibration) -> dict[str, Any]:
 
 @torch.no_grad()
 def predict(
-    checkpoint: Path, shard_files: Sequence[Path], out_dir: Path, overrides: list[str]
+    checkpoint: Path,
+    shard_files: Sequence[Path],
+    out_dir: Path,
+    overrides: list[str],
+    device: torch.device = CPU,
 ) -> int:
-    """Write the module docstring's files for every frame; returns the number of frames."""
+    """Write the module docstring's files for every frame, the network on device (bf16 autocast
+    on CUDA, model.network.device); returns the number of frames."""
     footers = read_shard_footers(shard_files)  # each footer read once
-    trained = load_trained_network(checkpoint, footers, overrides)
+    trained = load_trained_network(checkpoint, footers, overrides, device)
     network, config, pipeline_config = trained.network, trained.config, trained.pipeline_config
     object_types = sorted({t.object_type for t in pipeline_config.anchors.templates})
     object_type = pipeline_config.anchors.templates[0].object_type
@@ -250,8 +262,9 @@ def predict(
         records[row.frame_id] = _frame_record(row, truth.calib)
         if frames < FIGURE_FRAMES:
             atomic_write_bytes(out_dir / LEFT_FOLDER / f"{row.frame_id}.png", row.left_png)
-        outputs = network(to_device(collate([sample]), torch.device("cpu")))
-        disparity = outputs["disparity"][0, : row.height, : row.width].float().numpy()
+        with autocast(device):
+            outputs = network(to_device(collate([sample]), device))
+        disparity = outputs["disparity"][0, : row.height, : row.width].float().cpu().numpy()
         disparity = np.clip(disparity, 0, MAX_STORABLE_DISPARITY)
         name = row.frame_id
         atomic_write_bytes(out_dir / "disparity" / f"{name}.png", encode_disparity_png(disparity))
@@ -259,10 +272,10 @@ def predict(
         text = ""
         if "header_center" in outputs:
             detections = Detections(
-                outputs["header_center"].float().numpy().astype(np.float64),
-                outputs["header_size"].float().numpy().astype(np.float64),
-                outputs["header_rotation_y"].float().numpy().astype(np.float64),
-                outputs["header_score"].float().numpy().astype(np.float64),
+                outputs["header_center"].float().cpu().numpy().astype(np.float64),
+                outputs["header_size"].float().cpu().numpy().astype(np.float64),
+                outputs["header_rotation_y"].float().cpu().numpy().astype(np.float64),
+                outputs["header_score"].float().cpu().numpy().astype(np.float64),
             )
             labels, scores = frame_results(
                 detections, disparity, calib, object_type, config.network
@@ -290,11 +303,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_checkpoint_flag(parser)
     add_split_flags(parser)
     parser.add_argument("--out", required=True)
+    add_device_flag(parser)
     parser.add_argument("overrides", nargs="*", help="settings as key=value")
 
 
 def run(args: argparse.Namespace) -> int:
     files = split_shard_files(args)
-    frames = predict(Path(args.ckpt), files, Path(args.out), list(args.overrides))
+    device = resolve_device(args.device)
+    frames = predict(Path(args.ckpt), files, Path(args.out), list(args.overrides), device)
     print(f"predicted {frames} frames into {args.out}")
     return 0

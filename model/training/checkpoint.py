@@ -21,27 +21,41 @@ from pipeline.io.shards import atomic_write_bytes
 CHECKPOINT_NAME = "checkpoint.pt"
 
 
-def rng_state() -> dict[str, Any]:
-    """The torch (CPU and CUDA) and numpy global RNG states, as tensors and numbers."""
+def rng_state(device: torch.device) -> dict[str, Any]:
+    """The torch CPU and numpy global RNG states and, training on a GPU, that GPU's generator
+    state (one, whatever the machine's GPU count: a run may resume on fewer GPUs), as tensors
+    and numbers."""
     kind, keys, position, has_gauss, cached = np.random.get_state()
     state: dict[str, Any] = {
         "torch": torch.get_rng_state(),
         "numpy_keys": torch.from_numpy(keys.astype(np.int64)),
         "numpy_rest": [kind, int(position), int(has_gauss), float(cached)],
     }
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
+    if device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(device)
     return state
 
 
-def set_rng_state(state: dict[str, Any]) -> None:
-    """Restore what rng_state returned."""
+def saved_cuda_state(state: dict[str, Any], index: int) -> torch.Tensor | None:
+    """The CUDA generator state rng_state saved for GPU `index`, None if it saved none: one
+    tensor (this module's form), or the list of every GPU's state that checkpoints held before,
+    of which GPU index's, or the first's where it saved fewer."""
+    saved = state.get("cuda")
+    if saved is None or isinstance(saved, torch.Tensor):
+        return saved
+    return saved[index] if index < len(saved) else (saved[0] if saved else None)
+
+
+def set_rng_state(state: dict[str, Any], device: torch.device) -> None:
+    """Restore what rng_state returned, the CUDA state into device's generator (if on a GPU)."""
     torch.set_rng_state(state["torch"])
     kind, position, has_gauss, cached = state["numpy_rest"]
     keys = state["numpy_keys"].numpy().astype(np.uint32)
     np.random.set_state((kind, keys, position, has_gauss, cached))
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+    if device.type == "cuda":
+        cuda = saved_cuda_state(state, device.index or 0)
+        if cuda is not None:
+            torch.cuda.set_rng_state(cuda, device)
 
 
 def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:

@@ -17,7 +17,10 @@
   1/9) between the predicted code and pipeline.geometry.object_code.encode_objects of the
   assigned object (centre offsets, log size ratios, sin and cos of the yaw) against the RoI,
   summed over the 8 numbers and averaged over the positives.
-A part switched off (NetworkConfig.detection) or without samples contributes an exact zero.
+A part switched off (NetworkConfig.detection) or without samples contributes an exact zero; one
+without samples (a crop without a car: no positive anchor, no positive RoI) a zero that stays on
+the graph (_graph_zero), so that every parameter that trains gets a (zero) gradient: under DDP
+a rank whose parameter got none would leave the other ranks waiting for it.
 Everything is computed in float32, also under autocast.
 """
 
@@ -50,6 +53,12 @@ def _zero(like: torch.Tensor) -> torch.Tensor:
     return like.new_zeros(())
 
 
+def _graph_zero(prediction: torch.Tensor) -> torch.Tensor:
+    """A scalar 0 that depends on prediction (any shape, also empty): backward() reaches the
+    parameters that made it, with zero gradients."""
+    return prediction.float().sum() * 0
+
+
 def disparity_loss(
     outputs: dict[str, Any], batch: dict[str, Any], config: TrainConfig
 ) -> torch.Tensor:
@@ -65,8 +74,9 @@ def disparity_loss(
         raise ValueError(f"disparity {tuple(target.shape)} != {tuple(predictions[-1].shape)}")
     valid = (target > 0) & (target < config.network.max_disparity)
     if not valid.any():
-        # A zero that stays on the graph: a crop without targets must not break backward().
-        return predictions[-1].sum() * 0
+        # A zero that stays on the graph (of every output): a crop without targets must not
+        # break backward(), nor leave a parameter without a gradient under DDP.
+        return torch.stack([_graph_zero(p) for p in predictions]).sum()
     terms = [w * F.smooth_l1_loss(p[valid], target[valid], beta=DISPARITY_BETA)
              for w, p in zip(weights, predictions, strict=True)]  # fmt: skip
     return torch.stack(terms).sum()
@@ -95,7 +105,7 @@ def _sampled_class_loss(
             target = torch.zeros(len(index), dtype=logits.dtype, device=logits.device)
             target[:positives] = 1
             terms.append(F.binary_cross_entropy_with_logits(logits[b, index], target))
-    return torch.stack(terms).mean() if terms else _zero(logits)
+    return torch.stack(terms).mean() if terms else _graph_zero(logits)
 
 
 def focal_loss(
@@ -141,7 +151,7 @@ def rpn_losses(
     predicted = flat_deltas[rows[keep], pos_index[keep]]
     target = batch["anchor_pos_delta"].to(deltas)[keep]
     if not len(predicted):
-        return class_loss, _zero(logits)
+        return class_loss, _graph_zero(flat_deltas)
     box_loss = F.smooth_l1_loss(predicted, target, beta=RPN_DELTA_BETA, reduction="sum")
     return class_loss, box_loss / len(predicted)
 
@@ -164,7 +174,7 @@ def header_targets(
         yaw = batch["objects_yaw"][b].to(rois.device)[valid][chosen].float()
         codes.append(encode_objects(rois[positive].float(), centre, size, yaw, reference_size))
     like = outputs["header_logits"]
-    positive = torch.cat(labels) if labels else torch.zeros(0, dtype=torch.bool)
+    positive = torch.cat(labels) if labels else torch.zeros(0, dtype=torch.bool, device=like.device)
     joined = torch.cat(codes) if codes else like.new_zeros(0, CODE_COLUMNS)
     return {"label": positive.to(like.dtype), "positive": positive, "codes": joined}
 
@@ -175,13 +185,13 @@ def header_losses(
     """-> the header's confidence BCE and code smooth-L1 (scalars) of the module docstring."""
     logits = outputs["header_logits"]
     if not len(logits):
-        return _zero(logits), _zero(logits)
+        return _graph_zero(logits), _graph_zero(outputs["header_codes"])
     targets = header_targets(outputs, batch, reference_size.to(logits.device))
     class_loss = F.binary_cross_entropy_with_logits(logits, targets["label"])
     positive = targets["positive"]
     count = int(positive.sum())
     if not count:
-        return class_loss, _zero(logits)
+        return class_loss, _graph_zero(outputs["header_codes"])
     predicted = outputs["header_codes"][positive]
     box_loss = F.smooth_l1_loss(predicted, targets["codes"], beta=HEADER_CODE_BETA, reduction="sum")
     return class_loss, box_loss / count

@@ -158,9 +158,10 @@ def run_schedule(
             raise SystemExit(f"stage {stage.name} failed with status {status}")
         previous = folder / CHECKPOINT_NAME
     final = out / CHECKPOINT_NAME
-    temporary = final.with_name(f".{final.name}.tmp-{os.getpid()}")
-    shutil.copyfile(previous, temporary)
-    os.replace(temporary, final)
+    if int(os.environ.get("RANK", "0")) == 0:  # under torchrun, one copy (rank 0's)
+        temporary = final.with_name(f".{final.name}.tmp-{os.getpid()}")
+        shutil.copyfile(previous, temporary)
+        os.replace(temporary, final)
     return final
 
 

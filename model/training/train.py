@@ -7,9 +7,12 @@ stage of `make train`'s schedule, model.training.schedule, is one).
 
 One step, in this order: next batch -> to device -> forward (bf16 autocast on CUDA) -> losses ->
 backward (DDP all-reduces gradients) -> optimizer step -> hooks (metrics.jsonl line, progress bar,
-checkpoint every `checkpoint_every` steps). The scheduler steps once an epoch. A run writes
-RUN/checkpoint.pt (atomically), RUN/metrics.jsonl, RUN/loss_curve.png and RUN/summary.json
-(disparity end-point error on held-out frames before and after training).
+checkpoint every `checkpoint_every` steps). TrainConfig.device (or --device) says where:
+model.network.device, a GPU when there is one by default. Under DDP every rank waits at the end
+of a run until rank 0 has written the checkpoint, so that whatever reads it next finds it. The
+scheduler steps once an epoch. A run writes RUN/checkpoint.pt (atomically), RUN/metrics.jsonl,
+RUN/loss_curve.png and RUN/summary.json (disparity end-point error on held-out frames before and
+after training).
 """
 
 from __future__ import annotations
@@ -30,11 +33,12 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from model.config import TrainConfig, follow_shards, load_config
+from model.config import AUTO_DEVICE, TrainConfig, follow_shards, load_config
 from model.data.batch import to_device
 from model.data.collate import make_loader
 from model.data.dataset import ShardDataset, read_pipeline_config
-from model.flags import add_shards_flag
+from model.flags import add_device_flag, add_shards_flag
+from model.network.device import autocast, prepare, resolve_device
 from model.network.stereo_net import StereoObjectMatchingNet
 from model.training.checkpoint import (
     CHECKPOINT_NAME,
@@ -72,16 +76,16 @@ class Distributed:
         return self.rank == 0
 
 
-def init_distributed() -> Distributed:
-    """Join the process group torchrun describes in the environment, if any."""
+def init_distributed(device: str = AUTO_DEVICE) -> Distributed:
+    """Join the process group torchrun describes in the environment, if any: NCCL where the
+    device setting (TrainConfig.device) resolves to a GPU, gloo on CPUs."""
     world_size = int(os.environ.get("WORLD_SIZE", "1"))
     if world_size == 1:
         return Distributed()
-    backend = "nccl" if torch.cuda.is_available() else "gloo"
-    dist.init_process_group(backend=backend)
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-    if torch.cuda.is_available():
-        torch.cuda.set_device(local_rank)
+    resolved = resolve_device(device, local_rank)
+    prepare(resolved)  # NCCL binds to the current GPU
+    dist.init_process_group(backend="nccl" if resolved.type == "cuda" else "gloo")
     return Distributed(dist.get_rank(), dist.get_world_size(), local_rank)
 
 
@@ -106,14 +110,17 @@ class Trainer:
     """The model, its optimizer and data, and the loop that trains them."""
 
     def __init__(
-        self, config: TrainConfig, shards: Path, out_dir: Path, place: Distributed
+        self,
+        config: TrainConfig,
+        shards: Path,
+        out_dir: Path,
+        place: Distributed,
+        device: torch.device | None = None,
     ) -> None:
+        """device: where to train; None resolves config.device (model.network.device)."""
         self.config, self.out_dir, self.place = config, out_dir, place
-        self.device = (
-            torch.device("cuda", place.local_rank)
-            if torch.cuda.is_available()
-            else torch.device("cpu")
-        )
+        self.device = device or resolve_device(config.device, place.local_rank)
+        prepare(self.device)
         train_files = list_shards(shards, TRAIN_SPLITS)
         if not train_files:
             raise FileNotFoundError(f"no training shards under {shards}/{{train,training}}/")
@@ -125,7 +132,7 @@ class Trainer:
             train_files, config, rank=place.rank, world_size=place.world_size, train=True
         )
         # One loader for the whole run: its workers persist and read the epoch from shared memory.
-        self.loader = make_loader(self.dataset, config)
+        self.loader = make_loader(self.dataset, config, pin_memory=self.device.type == "cuda")
         torch.manual_seed(config.seed)
         network = StereoObjectMatchingNet(config.network, self.dataset.pipeline_config)
         self.network = network.to(self.device)
@@ -133,10 +140,12 @@ class Trainer:
             self.network.freeze_stereo()
         self.model: torch.nn.Module = self.network
         if place.world_size > 1:
+            # Every trained parameter is on every step's loss graph (model.training.losses keeps
+            # even a car-less crop's zero losses on it), so DDP need not search for unused ones.
             self.model = torch.nn.parallel.DistributedDataParallel(
                 self.network,
-                device_ids=[place.local_rank] if self.device.type == "cuda" else None,
-                find_unused_parameters=config.network.detection != "none",
+                device_ids=[self.device.index] if self.device.type == "cuda" else None,
+                find_unused_parameters=False,
             )
         self.optimizer = torch.optim.Adam(parameter_groups(self.network, config), lr=config.lr)
         self.scheduler = torch.optim.lr_scheduler.MultiStepLR(
@@ -151,15 +160,15 @@ class Trainer:
         """Forward, losses, backward and an optimizer step on one batch; returns the losses."""
         self.model.train()
         batch = to_device(batch, self.device)
-        with torch.autocast(
-            device_type=self.device.type, dtype=torch.bfloat16, enabled=self.device.type == "cuda"
-        ):
+        with autocast(self.device):
             outputs = self.model(batch)
             losses = compute_losses(outputs, batch, self.config)
         self.optimizer.zero_grad(set_to_none=True)
         losses["total"].backward()
         self.optimizer.step()
-        return {name: float(value.detach()) for name, value in losses.items()}
+        # One copy to the host (a GPU sync) for all the losses, not one a loss.
+        values = torch.stack([value.detach().float() for value in losses.values()]).cpu().tolist()
+        return dict(zip(losses, values, strict=True))
 
     # ------------------------------------------------------------------ state
     def state(self) -> dict[str, Any]:
@@ -167,7 +176,7 @@ class Trainer:
             "model": self.network.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
-            "rng": rng_state(),
+            "rng": rng_state(self.device),
             "step": self.step,
             "epoch": self.epoch,
             "step_in_epoch": self.step_in_epoch,
@@ -185,10 +194,11 @@ class Trainer:
         self.network.load_state_dict(payload["model"])
         self.optimizer.load_state_dict(payload["optimizer"])
         self.scheduler.load_state_dict(payload["scheduler"])
-        set_rng_state(payload["rng"])
+        set_rng_state(payload["rng"], self.device)
         self.step, self.epoch = payload["step"], payload["epoch"]
         self.step_in_epoch = payload["step_in_epoch"]
-        _keep_metrics_until(self.out_dir / METRICS_NAME, self.step)
+        if self.place.is_main:  # the one rank that writes metrics.jsonl
+            _keep_metrics_until(self.out_dir / METRICS_NAME, self.step)
 
     # ------------------------------------------------------------------ the loop
     def total_steps(self, max_steps: int | None = None) -> int:
@@ -208,6 +218,8 @@ class Trainer:
                     self.step_in_epoch = 0
                     self.scheduler.step()
         self.save()
+        if self.place.world_size > 1:
+            dist.barrier()  # the checkpoint is on disk before any rank reads or copies it
         return self.step
 
     def _run_epoch(self, total: int, metrics: Path | None, bar: tqdm) -> bool:
@@ -268,6 +280,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="start from this checkpoint's weights only (optimizer, step, schedule fresh)",
     )
     parser.add_argument("--max-steps", type=int, help="stop after this many steps in all")
+    add_device_flag(parser, default=None)  # None: TrainConfig.device (auto unless set)
     parser.add_argument("overrides", nargs="*", help="settings as key=value, network.x=value")
 
 
@@ -281,8 +294,9 @@ def main(argv: Sequence[str]) -> int:
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    config = load_config(args.config, args.preset, list(args.overrides))
-    place = init_distributed()
+    overrides = [*args.overrides, *([f"device={args.device}"] if args.device else [])]
+    config = load_config(args.config, args.preset, overrides)
+    place = init_distributed(config.device)
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     trainer = Trainer(config, Path(args.shards), out_dir, place)
