@@ -20,7 +20,7 @@ RUN_FLAGS := $(if $(DATA),--data $(DATA),--synthetic-frames $(SYNTH_FRAMES)) \
              $(if $(WORKERS),--workers $(WORKERS)) --executor $(EXECUTOR) \
              $(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS))
 
-.PHONY: help setup stages stats anchor-sweep inspect train train-paper predict eval eval-vkitti2 diagnose ablation test lint format bench bench-peers bench-loader bench-train clean FORCE
+.PHONY: help setup stages stats anchor-sweep inspect train train-paper predict eval eval-vkitti2 diagnose ablation test lint format bench bench-peers bench-loader bench-train gpu-check clean FORCE
 
 help:
 	@echo "make stages [DATA=kitti_root] [OUT=out]   build training shards (synthetic set without DATA)"
@@ -42,6 +42,7 @@ help:
 	@echo "make bench-peers                          ours beside disparity-only scripts, same frames"
 	@echo "make bench-loader                         training loader samples/s, proposal work"
 	@echo "make bench-train                          training samples/s of both presets"
+	@echo "make gpu-check                            on a GPU: the suite, bf16 steps, speed, memory (gpu_check.json)"
 
 setup: .venv/.installed
 
@@ -197,6 +198,10 @@ bench-peers: setup
 
 bench-loader: setup
 	$(PY) scripts/bench_loader.py --json bench_loader.json
+
+# scripts/gpu_check.sh: what the first GPU run should measure (docs/benchmarks.md); --dry-run in CI.
+gpu-check: setup
+	PY=$(PY) bash scripts/gpu_check.sh --out gpu_check.json
 
 bench-train: setup
 	$(PY) scripts/bench_train.py --json bench_train.json

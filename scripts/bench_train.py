@@ -39,12 +39,15 @@ def synthetic_shards(work: Path, frames: int) -> Path:
     return work / "out" / "shards"
 
 
-def bench_preset(name: str, shards: Path, work: Path, overrides: list[str]) -> dict:
+def bench_preset(
+    name: str, shards: Path, work: Path, overrides: list[str], timed_steps: int | None = None
+) -> dict:
+    """One preset's row: WARMUP_STEPS, then timed_steps (default TIMED_STEPS[name]) timed."""
     config = with_overrides(PRESETS[name], overrides)
     run = work / f"run_{name}"
     run.mkdir()
     trainer = Trainer(config, shards, run, Distributed())
-    trainer.fit(max_steps=WARMUP_STEPS + TIMED_STEPS[name], progress=False)
+    trainer.fit(max_steps=WARMUP_STEPS + (timed_steps or TIMED_STEPS[name]), progress=False)
     records = [json.loads(x) for x in (run / METRICS_NAME).read_text().splitlines()]
     timed = records[WARMUP_STEPS:]
     data = statistics.median(r["data_seconds"] for r in timed)
