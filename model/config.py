@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,12 +30,23 @@ RPN_LOSSES = ("focal", "sampled")
 #: the weights train (StereoObjectMatchingNet.keep_stereo_running_statistics).
 BATCH_NORM_MODES = ("batch", "running")
 #: Arithmetic of the training step's and of prediction's forward (model.training.precision):
-#: "auto" is bfloat16 autocast where it is faster and holds accuracy, else float32.
+#: "auto" is bfloat16 autocast on CUDA, float32 elsewhere.
 PRECISIONS = ("auto", "float32", "bfloat16")
 #: What a sample's disparity target is (model.data.rows.uses_dense_truth): "auto" the dense ground
 #: truth for rows without LiDAR (Scene Flow, Virtual KITTI 2), the LiDAR disparity otherwise;
 #: "lidar" always the sparse LiDAR disparity_png; "dense" always disparity_dense_png.
 DISPARITY_TARGETS = ("auto", "lidar", "dense")
+#: Where the model runs (model.network.device): auto (a GPU when there is one), cpu, cuda, cuda:N.
+AUTO_DEVICE = "auto"
+DEVICE_PATTERN = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
+DEVICE_HELP = "auto (a GPU when there is one), cpu, cuda (this rank's GPU) or cuda:N"
+
+
+def check_device_setting(setting: str) -> str:
+    """The setting if it is one of DEVICE_PATTERN's forms; ValueError otherwise."""
+    if not DEVICE_PATTERN.match(setting):
+        raise ValueError(f"device must be {DEVICE_HELP}, got {setting!r}")
+    return setting
 
 
 @dataclass(frozen=True)
@@ -147,6 +159,7 @@ class TrainConfig:
     batch_norm: str = "batch"  # one of BATCH_NORM_MODES, for the stereo network's batch norms
     precision: str = "auto"  # one of PRECISIONS, of the training step
     prediction_precision: str = "auto"  # one of PRECISIONS, of prediction and diagnosis
+    device: str = AUTO_DEVICE  # where training runs: DEVICE_PATTERN (model.network.device)
 
     def __post_init__(self) -> None:
         if self.lr_stage not in LEARNING_RATE_STAGES:
@@ -160,6 +173,7 @@ class TrainConfig:
             raise ValueError(f"batch_norm must be one of {BATCH_NORM_MODES}")
         if self.disparity_target not in DISPARITY_TARGETS:
             raise ValueError(f"disparity_target must be one of {DISPARITY_TARGETS}")
+        check_device_setting(self.device)
         if self.freeze_stereo and self.network.detection == "none":
             raise ValueError("freeze_stereo trains the detector heads: network.detection is none")
         for name in ("crop_height", "crop_width"):
