@@ -42,7 +42,7 @@ def loss_gradient_norms(
     """Medians over the batches of each weighted loss term's gradient norm into the detector's
     input volume ("volume") and into the feature extractor's parameters ("features"), of the
     loss values, and of the share of RoI voxels RoISelect keeps (None without a header)."""
-    state, was_training = rng_state(), network.training
+    state, was_training = rng_state(device), network.training
     network.train()
     features = [p for p in network.features.parameters() if p.requires_grad]
     weights = {"disp": 1.0, "rpn": 1.0, "header": config.header_weight}
@@ -65,7 +65,7 @@ def loss_gradient_norms(
             found.setdefault("roi_kept_share", []).append(float(outputs["roi_kept_share"]))
         network.zero_grad(set_to_none=True)
     network.train(was_training)
-    set_rng_state(state)
+    set_rng_state(state, device)
     medians = {key: float(np.median(values)) for key, values in found.items()}
     return {"batches": len(found.get("disp_loss", [])), "gradient_norm": {
         term: {"loss": medians[f"{term}_loss"], "volume": medians[f"{term}_volume"],
