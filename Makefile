@@ -183,9 +183,11 @@ $(TRAIN_OUT)/checkpoint.pt:
 
 ABLATION_OUT ?= $(OUT)/ablation
 ABLATION_BUDGET ?=
+# The shared disparity stage: `make train`'s stage 1 where it ran (the same shards), else trained.
+ABLATION_SHARED ?= $(wildcard $(TRAIN_OUT)/1-disparity/checkpoint.pt)
 ablation: setup $(RECIPE_SHARDS_PREREQ)
 	$(PY) -m model ablation --shards $(MODEL_SHARDS) --out $(ABLATION_OUT) --preset $(PRESET) \
-	    $(if $(ABLATION_BUDGET),--budget $(ABLATION_BUDGET))
+	    $(if $(ABLATION_BUDGET),--budget $(ABLATION_BUDGET)) $(if $(ABLATION_SHARED),--shared $(ABLATION_SHARED))
 
 FRAME ?= 000000
 inspect: setup

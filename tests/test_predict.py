@@ -190,6 +190,31 @@ def test_a_tiny_ablation_writes_its_tables_json_and_figure(
     assert trained.stat().st_mtime_ns == stamp  # a finished run is read, not trained again
 
 
+def test_the_ablation_adopts_only_a_disparity_run_of_its_own_shards(tmp_path: Path) -> None:
+    from model.evaluation.ablation import adopt_shared
+
+    shards, run = tmp_path / "shards", tmp_path / "train" / "1-disparity"
+    run.mkdir(parents=True)
+    (run / "checkpoint.pt").write_bytes(b"weights")
+
+    def summary(detection: str, trained_on: Path) -> None:
+        config = {"network": {"detection": detection}}
+        (run / "summary.json").write_text(json.dumps({"shards": str(trained_on), "steps": 7,
+                                                      "config": config}))  # fmt: skip
+
+    summary("rpn+header", shards)
+    with pytest.raises(SystemExit, match="not a disparity-only run"):
+        adopt_shared(run / "checkpoint.pt", tmp_path / "a", shards)
+    summary("none", tmp_path / "other")
+    with pytest.raises(SystemExit, match="trained on .*other"):
+        adopt_shared(run / "checkpoint.pt", tmp_path / "a", shards)
+    summary("none", shards)
+    adopted = adopt_shared(run / "checkpoint.pt", tmp_path / "a", shards)
+    assert adopted.read_bytes() == b"weights"
+    record = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert record["adopted_from"] == str(run / "checkpoint.pt") and record["steps"] == 7
+
+
 def test_ablation_spreads_are_over_the_seeds_that_have_a_figure() -> None:
     from model.evaluation.ablation import aggregate
 

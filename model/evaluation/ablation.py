@@ -1,7 +1,8 @@
 """`make ablation` / `python -m model ablation`: the paper's ablation tables, answered with seeds.
 
-Every row starts from one shared disparity checkpoint (stage 1, trained once, `shared/`) and gets
-the same number of steps after it (AblationBudget.row_steps):
+Every row starts from one shared disparity checkpoint (stage 1, trained once, `shared/`; with
+--shared, `make train`'s stage 1 adopted, so the two share it) and gets the same number of
+steps after it (AblationBudget.row_steps):
 - method 1 (plain PSMNet) continues disparity-only training for all of them, at the joint rate;
 - methods 2-9 warm their detector modules up on the fixed stereo network (warmup_steps), then
   train the whole network jointly with L_disp + L_rpn + 2 L_header (joint_steps), as `make train`.
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -30,11 +32,17 @@ from typing import Any
 import numpy as np
 
 from model.evaluation.page import write_ablation_page
-from model.evaluation.report import FITS_ROW, NETWORK_ROW, evaluate_checkpoint, result_rows
+from model.evaluation.report import (
+    FITS_ROW,
+    NETWORK_ROW,
+    evaluate_checkpoint,
+    moderate_ap,
+    result_rows,
+)
 from model.flags import add_shards_flag
 from model.training.checkpoint import CHECKPOINT_NAME
-from model.training.schedule import JOINT_STAGE_SETTINGS
-from model.training.train import main as train_main
+from model.training.schedule import JOINT_STAGE_SETTINGS, run_stage
+from model.training.train import SUMMARY_NAME
 from pipeline.report.html import table
 
 #: (method, switches) of the paper's Table "detection modules and RoI sampling".
@@ -121,14 +129,27 @@ def _train(shards: Path, out: Path, preset: str, steps: int, settings: Sequence[
     checkpoint = out / CHECKPOINT_NAME
     if checkpoint.is_file():
         return checkpoint
-    argv = ["--shards", str(shards), "--out", str(out), "--preset", preset,
-            "--max-steps", str(steps)]  # fmt: skip
-    if init is not None:
-        argv += ["--init", str(init)]
-    status = train_main([*argv, UNBOUNDED_EPOCHS, *settings])
-    if status:
-        raise SystemExit(f"ablation run {out} failed with status {status}")
-    return checkpoint
+    return run_stage(shards, out, preset, [UNBOUNDED_EPOCHS, *settings], init, max_steps=steps)
+
+
+def adopt_shared(source: Path, folder: Path, shards: Path) -> Path:
+    """Copy a trained disparity-only checkpoint and its summary.json into folder as the shared
+    stage; SystemExit when it is not a disparity-only run, or was trained on other shards."""
+    summary_path = source.parent / SUMMARY_NAME
+    if not source.is_file() or not summary_path.is_file():
+        raise SystemExit(f"--shared {source}: needs a checkpoint with its {SUMMARY_NAME} beside it")
+    summary = json.loads(summary_path.read_text())
+    if summary["config"]["network"]["detection"] != "none":
+        raise SystemExit(f"--shared {source}: not a disparity-only run (detection "
+                         f"{summary['config']['network']['detection']!r})")  # fmt: skip
+    trained_on = summary.get("shards")
+    if trained_on is not None and Path(trained_on).resolve() != shards.resolve():
+        raise SystemExit(f"--shared {source}: trained on {trained_on}, not on {shards}")
+    folder.mkdir(parents=True, exist_ok=True)
+    summary["adopted_from"] = str(source)
+    (folder / SUMMARY_NAME).write_text(json.dumps(summary, indent=2) + "\n")
+    shutil.copyfile(source, folder / CHECKPOINT_NAME)
+    return folder / CHECKPOINT_NAME
 
 
 def run_method(
@@ -158,11 +179,7 @@ def run_method(
 # ----------------------------------------------------------------------------- figures of a run
 def _ap(detection: dict[str, Any] | None, overlap: str, metric: str) -> float | None:
     """Car AP40 moderate of one result row at an IoU ("0.5" or "0.7"), None without it."""
-    if not detection:
-        return None
-    key = "Car@0.5" if overlap == "0.5" else "Car"
-    values = detection.get(key, {}).get(metric, {}).get("AP40")
-    return None if values is None else float(values[1])
+    return moderate_ap(detection, "Car@0.5" if overlap == "0.5" else "Car", metric)
 
 
 def run_figures(scores: dict[str, Any]) -> dict[str, float | None]:
@@ -198,12 +215,17 @@ def aggregate(per_seed: Sequence[dict[str, float | None]]) -> dict[str, dict[str
 def run_ablation(
     shards: Path, out_dir: Path, preset: str, budget: AblationBudget, extra: Sequence[str] = (),
     methods_run: Sequence[str] | None = None, seeds: int = SEEDED_METHODS_SEEDS,
+    shared_from: Path | None = None,
 ) -> Path:  # fmt: skip
     """The shared stage, every row (of methods_run, all by default) and seed (`seeds` for the
     SEEDED_METHODS), then report.md, ablation.json and ablation.png."""
     start = time.perf_counter()
-    shared = _train(shards, out_dir / SHARED_FOLDER, preset, budget.disparity_steps,
+    shared_dir = out_dir / SHARED_FOLDER
+    if shared_from is not None and not (shared_dir / CHECKPOINT_NAME).is_file():
+        adopt_shared(shared_from, shared_dir, shards)
+    shared = _train(shards, shared_dir, preset, budget.disparity_steps,
                     [*DISPARITY_SETTINGS, *extra], None)  # fmt: skip
+    shared_summary = json.loads((shared_dir / SUMMARY_NAME).read_text())
     tables = ((DETECTION_ROWS, DETECTION_DEFAULTS), (FUSION_ROWS, FUSION_DEFAULTS))
     trained: dict[tuple[str, ...], dict[str, Any]] = {}
     methods: dict[str, dict[str, Any]] = {}
@@ -223,6 +245,9 @@ def run_ablation(
                                      "figures": aggregate(per_seed)}  # fmt: skip
             methods[name] = trained[settings]
     result = {"preset": preset, "budget": asdict(budget), "extra_settings": list(extra),
+              "shared_stage": {"steps": shared_summary["steps"],
+                               "adopted_from": shared_summary.get("adopted_from"),
+                               "held_out_after": shared_summary["held_out_after"]},
               "seconds": time.perf_counter() - start, "methods": methods}  # fmt: skip
     (out_dir / "ablation.json").write_text(json.dumps(result, indent=2) + "\n")
     plot_ablation(methods, out_dir / "ablation.png")
@@ -254,9 +279,11 @@ DETECTION_HEADERS = ("method", "output", "BEV @0.5", "3D @0.5", "BEV @0.7", "3D 
 
 def summary_note(result: dict[str, Any]) -> str:
     budget = result["budget"]
+    shared = result.get("shared_stage") or {"steps": budget["disparity_steps"]}
+    adopted = f" (adopted: {shared['adopted_from']})" if shared.get("adopted_from") else ""
     return (
-        f"Preset {result['preset']}; shared disparity stage {budget['disparity_steps']} "
-        f"steps; every row {budget['warmup_steps'] + budget['joint_steps']} steps after it "
+        f"Preset {result['preset']}; shared disparity stage {shared['steps']} steps"
+        f"{adopted}; every row {budget['warmup_steps'] + budget['joint_steps']} steps after it "
         f"(methods 2-9: {budget['warmup_steps']} warm-up on the fixed stereo network, then "
         f"{budget['joint_steps']} joint; method 1: disparity only); "
         f"{result['seconds'] / 60:.0f} min in all. Means over seeds, min-max in brackets."
@@ -350,6 +377,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--methods", help="comma-separated methods to run (all by default)")
     parser.add_argument("--seeds", type=int, default=SEEDED_METHODS_SEEDS,
                         help=f"seeds of methods {', '.join(SEEDED_METHODS)}")  # fmt: skip
+    parser.add_argument(
+        "--shared",
+        help="a disparity-only checkpoint trained on the same shards "
+        "(make train's stage 1) to start every row from, instead of training one",
+    )
     parser.add_argument("settings", nargs="*", help="key=value settings shared by every run")
 
 
@@ -359,6 +391,7 @@ def run(args: argparse.Namespace) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     methods = args.methods.split(",") if args.methods else None
     report = run_ablation(Path(args.shards), out_dir, args.preset, budget, list(args.settings),
-                          methods, args.seeds)  # fmt: skip
+                          methods, args.seeds,
+                          Path(args.shared) if args.shared else None)  # fmt: skip
     print(report.read_text())
     return 0

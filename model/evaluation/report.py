@@ -159,11 +159,20 @@ def dense_depth_scores(pred_dir: Path, calibrations: dict[str, tuple[float, floa
     return {"frames": len(per_frame), "truth": DENSE_TRUTH, "depth": mean_metrics(per_frame)}
 
 
-def _ap(detection: dict[str, Any], name: str, metric: str, key: str = "AP40") -> str:
+def moderate_ap(
+    detection: dict[str, Any] | None, name: str, metric: str, key: str = "AP40"
+) -> float | None:
+    """The moderate AP (%) of a class key ("Car", "Car@0.5"), metric ("2d", "bev", "3d") and
+    measure ("AP40", "AP11") of a detection result; None where it has none."""
     try:
-        return f"{detection[name][metric][key][MODERATE]:.2f}"
+        return float(detection[name][metric][key][MODERATE])  # type: ignore[index]
     except (KeyError, IndexError, TypeError):
-        return "-"
+        return None
+
+
+def _ap(detection: dict[str, Any], name: str, metric: str, key: str = "AP40") -> str:
+    value = moderate_ap(detection, name, metric, key)
+    return "-" if value is None else f"{value:.2f}"
 
 
 def depth_table(rows: dict[str, dict[str, Any]]) -> list[str]:

@@ -138,6 +138,25 @@ def parse_shard_sets(values: Sequence[str]) -> dict[str, Path]:
     return sets
 
 
+def run_stage(
+    shards: Path, folder: Path, preset: str, settings: Sequence[str], init: Path | None = None,
+    config_file: Path | None = None, max_steps: int | None = None,
+) -> Path:  # fmt: skip
+    """One training run (`model.training.train`) into folder, from init's weights when given;
+    returns its checkpoint. SystemExit naming the folder when the run fails."""
+    argv = ["--shards", str(shards), "--out", str(folder), "--preset", preset]
+    if config_file is not None:
+        argv += ["--config", str(config_file)]
+    if init is not None:
+        argv += ["--init", str(init)]
+    if max_steps is not None:
+        argv += ["--max-steps", str(max_steps)]
+    status = train.main([*argv, *settings])
+    if status:
+        raise SystemExit(f"training run {folder} failed with status {status}")
+    return folder / CHECKPOINT_NAME
+
+
 def run_schedule(
     schedule: Sequence[Stage],
     shards: Path | Mapping[str, Path],
@@ -158,17 +177,10 @@ def run_schedule(
     previous = init
     for index, stage in enumerate(schedule):
         folder = stage_folder(out, index, stage)
-        argv = ["--shards", str(sets[stage.shards]), "--out", str(folder), "--preset", preset]
-        if config_file is not None:
-            argv += ["--config", str(config_file)]
-        if previous is not None:
-            argv += ["--init", str(previous)]
         print(f"== stage {index + 1}/{len(schedule)}: {stage.name} on {sets[stage.shards]} "
               f"-> {folder}", flush=True)  # fmt: skip
-        status = train.main([*argv, *stage.overrides(preset), *overrides])
-        if status:
-            raise SystemExit(f"stage {stage.name} failed with status {status}")
-        previous = folder / CHECKPOINT_NAME
+        settings = [*stage.overrides(preset), *overrides]
+        previous = run_stage(sets[stage.shards], folder, preset, settings, previous, config_file)
     final = out / CHECKPOINT_NAME
     if int(os.environ.get("RANK", "0")) == 0:  # under torchrun, one copy (rank 0's)
         temporary = final.with_name(f".{final.name}.tmp-{os.getpid()}")

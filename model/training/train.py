@@ -340,7 +340,8 @@ def run(args: argparse.Namespace) -> int:
     seconds = time.perf_counter() - start
     if place.is_main:
         after = validation_errors(trainer)
-        summary = {"preset": config.preset, "steps": steps, "train_seconds": seconds,
+        summary = {"preset": config.preset, "shards": str(args.shards), "steps": steps,
+                   "train_seconds": seconds,
                    "init_checkpoint": args.init, "freeze_stereo": config.freeze_stereo,
                    "batch_norm": config.batch_norm, "precision": trainer.precision,
                    "held_out_before": before, "held_out_after": after,
