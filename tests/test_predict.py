@@ -163,12 +163,19 @@ def test_a_tiny_ablation_writes_its_tables_json_and_figure(
     settings = [*FAST, *FEW_PROPOSALS]
     report = run_ablation(synthetic_shards, tmp_path, "tiny", budget, settings, ["1", "5"], 1)
     result = json.loads((tmp_path / "ablation.json").read_text())
-    assert list(result["methods"]) == ["1: PSMNet (no detection)", "5: + select (RoISelect)"]
+    assert list(result["methods"])[::2] == ["1: PSMNet (no detection)", "5: + select (RoISelect)"]
     shared = json.loads((tmp_path / "shared" / "summary.json").read_text())
     assert shared["config"]["network"]["detection"] == "none" and shared["steps"] == 1
     continued = json.loads((tmp_path / "method_1/seed_0/continued/summary.json").read_text())
-    assert continued["steps"] == budget.row_steps
+    assert continued["steps"] == budget.joint_steps
     assert continued["init_checkpoint"] == str(tmp_path / "shared" / "checkpoint.pt")
+    more = json.loads((tmp_path / "method_1/seed_0/continued_more/summary.json").read_text())
+    assert more["steps"] == budget.warmup_steps and more["init_checkpoint"].endswith(
+        "continued/checkpoint.pt"
+    )
+    assert list(result["methods"])[1].startswith("1*") and (
+        result["methods"]["1*: PSMNet, joint_steps only"]["seeds"] == 1
+    )
     warm = json.loads((tmp_path / "method_5/seed_0/warmup/summary.json").read_text())
     assert warm["freeze_stereo"] and warm["init_checkpoint"] == continued["init_checkpoint"]
     assert warm["gradients_at_start"] is None  # the stereo network is fixed there
@@ -183,7 +190,7 @@ def test_a_tiny_ablation_writes_its_tables_json_and_figure(
     text = report.read_text()
     assert "| 5: + select (RoISelect) | 1 |" in text and "network + fits" in text
     assert (tmp_path / "ablation.png").stat().st_size > 5_000
-    trained = tmp_path / "method_1/seed_0/continued/checkpoint.pt"
+    trained = tmp_path / "method_1/seed_0/continued_more/checkpoint.pt"
     stamp = trained.stat().st_mtime_ns
     again = run_ablation(synthetic_shards, tmp_path, "tiny", budget, settings, ["1"], 1)
     assert "| 1: PSMNet (no detection) | 1 |" in again.read_text()
@@ -213,6 +220,16 @@ def test_the_ablation_adopts_only_a_disparity_run_of_its_own_shards(tmp_path: Pa
     assert adopted.read_bytes() == b"weights"
     record = json.loads((tmp_path / "a" / "summary.json").read_text())
     assert record["adopted_from"] == str(run / "checkpoint.pt") and record["steps"] == 7
+
+
+def test_native_bfloat16_reads_the_cpu_flags(tmp_path: Path) -> None:
+    from model.training.precision import native_bfloat16
+
+    cpu, info = torch.device("cpu"), tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nflags\t\t: fpu sse2 avx512f avx512_bf16\n")
+    assert native_bfloat16(cpu, info) and native_bfloat16(torch.device("cuda"), info)
+    info.write_text("processor\t: 0\nflags\t\t: fpu sse2 avx2 avx512f\n")
+    assert not native_bfloat16(cpu, info) and not native_bfloat16(cpu, tmp_path / "absent")
 
 
 def test_ablation_spreads_are_over_the_seeds_that_have_a_figure() -> None:

@@ -40,7 +40,9 @@ from model.evaluation.report import (
     result_rows,
 )
 from model.flags import add_shards_flag
+from model.prediction.predict import CPU
 from model.training.checkpoint import CHECKPOINT_NAME
+from model.training.precision import BFLOAT16, FLOAT32, native_bfloat16
 from model.training.schedule import JOINT_STAGE_SETTINGS, run_stage
 from model.training.train import SUMMARY_NAME
 from pipeline.report.html import table
@@ -72,6 +74,7 @@ FUSION_DEFAULTS = ["network.detection=rpn+header", "network.sampling=deep+select
 #: 1's RMSE (its values are near 0.11), so it is quoted as printed.
 PAPER_ROWS = {
     "1": (2.847, None, None),
+    "1*": (None, None, None),
     "2": (1.938, None, None),
     "3": (1.934, 21.77, 13.72),
     "4": (1.924, 25.80, 16.90),
@@ -84,6 +87,12 @@ PAPER_ROWS = {
 #: Methods run with several seeds (the paper's baseline, its first detection row and its model).
 SEEDED_METHODS = ("1", "2", "5")
 SEEDED_METHODS_SEEDS = 3
+#: Method 1 after as many stereo updates as a joint stage gives (joint_steps), beside method 1
+#: after as many steps as every row (row_steps): the first has the stereo network of methods
+#: 2-9 updated as often, the second their compute.
+EQUAL_UPDATES_ROW = "1*: PSMNet, joint_steps only"
+#: Where a method-1 run scores its equal-updates checkpoint.
+EQUAL_UPDATES_FOLDER = "eval_equal_updates"
 #: Folder of the shared disparity stage under OUT.
 SHARED_FOLDER = "shared"
 #: The shared stage's settings (the "cpu" schedule's stage 1 rate; its steps are the budget's).
@@ -100,8 +109,11 @@ class AblationBudget:
     """Steps of each part; `scale` multiplies all of them (ABLATION_BUDGET)."""
 
     disparity_steps: int = 840  # the shared stage 1, as the "cpu" schedule's (7 epochs of 120)
-    warmup_steps: int = 240  # methods 2-9: detector modules on the fixed stereo network
-    joint_steps: int = 240  # then the whole network
+    # Methods 2-9: detector modules on the fixed stereo network, then the whole network. 120 + 120
+    # fit the default within 2 hours on 2 cores (docs/results.md, "The ablation": a warm-up step
+    # 1.2 s, a joint one 1.8 s, a disparity one 0.55 s, a scoring 156 s at bfloat16).
+    warmup_steps: int = 120
+    joint_steps: int = 120
 
     def scaled(self, scale: float) -> AblationBudget:
         if scale <= 0:
@@ -152,28 +164,55 @@ def adopt_shared(source: Path, folder: Path, shards: Path) -> Path:
     return folder / CHECKPOINT_NAME
 
 
+def evaluation_precision() -> str:
+    """The rows' prediction precision: bfloat16 where the CPU has it natively (2.5x faster
+    prediction, the same depth; model.training.precision), float32 elsewhere."""
+    return BFLOAT16 if native_bfloat16(CPU) else FLOAT32
+
+
+def _scored(checkpoint: Path, shards: Path, out: Path, train_seconds: float) -> dict[str, Any]:
+    """evaluate_checkpoint into out, with the training time; written to out/metrics.json."""
+    precision = f"prediction_precision={evaluation_precision()}"
+    scores = evaluate_checkpoint(checkpoint, shards, out, overrides=[precision])
+    scores["train_seconds"] = train_seconds
+    (out / "metrics.json").write_text(json.dumps(scores, indent=2) + "\n")
+    return scores
+
+
 def run_method(
     shards: Path, run: Path, preset: str, budget: AblationBudget, settings: Sequence[str],
     shared: Path, extra: Sequence[str],
 ) -> dict[str, Any]:  # fmt: skip
-    """Train one row (one seed) from the shared checkpoint and score it; its metrics.json."""
+    """Train one row (one seed) from the shared checkpoint and score it; its metrics.json.
+    Method 1 is scored twice: after joint_steps (as many stereo updates as a joint stage gives,
+    in EQUAL_UPDATES_FOLDER) and after row_steps (as many steps as every row)."""
     metrics = run / "eval" / "metrics.json"
     if metrics.is_file():
         return json.loads(metrics.read_text())
     start = time.perf_counter()
     if "network.detection=none" in settings:
-        final = _train(shards, run / "continued", preset, budget.row_steps,
-                       [*settings, *CONTINUATION_SETTINGS, *extra], shared)  # fmt: skip
+        continuation = [*settings, *CONTINUATION_SETTINGS, *extra]
+        equal = _train(shards, run / "continued", preset, budget.joint_steps, continuation, shared)
+        if not (run / EQUAL_UPDATES_FOLDER / "metrics.json").is_file():
+            _scored(equal, shards, run / EQUAL_UPDATES_FOLDER, time.perf_counter() - start)
+        final = _train(shards, run / "continued_more", preset, budget.warmup_steps,
+                       continuation, equal)  # fmt: skip
     else:
         warm = _train(shards, run / "warmup", preset, budget.warmup_steps,
                       [*settings, *WARMUP_SETTINGS, *extra], shared)  # fmt: skip
         final = _train(shards, run / "joint", preset, budget.joint_steps,
                        [*settings, *JOINT_STAGE_SETTINGS, *extra], warm)  # fmt: skip
-    train_seconds = time.perf_counter() - start
-    scores = evaluate_checkpoint(final, shards, run / "eval")
-    scores["train_seconds"] = train_seconds
-    metrics.write_text(json.dumps(scores, indent=2) + "\n")
-    return scores
+    return _scored(final, shards, run / "eval", time.perf_counter() - start)
+
+
+def seed_folder(out_dir: Path, method: str, seed: int) -> Path:
+    """OUT/method_<m>/seed_<s>: one training run of a row."""
+    return out_dir / f"method_{method}" / f"seed_{seed}"
+
+
+def equal_updates_figures(run: Path) -> dict[str, float | None]:
+    """Method 1's figures after joint_steps (run_method's first scoring)."""
+    return run_figures(json.loads((run / EQUAL_UPDATES_FOLDER / "metrics.json").read_text()))
 
 
 # ----------------------------------------------------------------------------- figures of a run
@@ -237,14 +276,20 @@ def run_ablation(
             if settings not in trained:
                 per_seed = []
                 for seed in range(seeds if method_id(name) in SEEDED_METHODS else 1):
-                    run = out_dir / f"method_{method_id(name)}" / f"seed_{seed}"
+                    run = seed_folder(out_dir, method_id(name), seed)
                     per_seed.append(run_figures(run_method(shards, run, preset, budget,
                                                            [*settings, f"seed={seed}"], shared,
                                                            extra)))  # fmt: skip
                 trained[settings] = {"settings": list(settings), "seeds": len(per_seed),
                                      "figures": aggregate(per_seed)}  # fmt: skip
             methods[name] = trained[settings]
+            if method_id(name) == "1":
+                equal = [equal_updates_figures(seed_folder(out_dir, "1", seed))
+                         for seed in range(methods[name]["seeds"])]  # fmt: skip
+                methods[EQUAL_UPDATES_ROW] = {"settings": list(settings), "seeds": len(equal),
+                                              "figures": aggregate(equal)}  # fmt: skip
     result = {"preset": preset, "budget": asdict(budget), "extra_settings": list(extra),
+              "prediction_precision": evaluation_precision(),
               "shared_stage": {"steps": shared_summary["steps"],
                                "adopted_from": shared_summary.get("adopted_from"),
                                "held_out_after": shared_summary["held_out_after"]},
@@ -285,7 +330,9 @@ def summary_note(result: dict[str, Any]) -> str:
         f"Preset {result['preset']}; shared disparity stage {shared['steps']} steps"
         f"{adopted}; every row {budget['warmup_steps'] + budget['joint_steps']} steps after it "
         f"(methods 2-9: {budget['warmup_steps']} warm-up on the fixed stereo network, then "
-        f"{budget['joint_steps']} joint; method 1: disparity only); "
+        f"{budget['joint_steps']} joint; method 1: disparity only, scored after "
+        f"{budget['joint_steps']} steps (1*: as many stereo updates as a joint stage) and after "
+        f"all of them); predicted in {result.get('prediction_precision', FLOAT32)}; "
         f"{result['seconds'] / 60:.0f} min in all. Means over seeds, min-max in brackets."
     )
 
@@ -373,7 +420,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="tiny")
     parser.add_argument("--budget", type=float, default=1.0,
                         help="scale of every part's steps (ABLATION_BUDGET; 1: the default, "
-                        "about 2 hours on 2 CPU cores)")  # fmt: skip
+                        "under 2 hours on 2 CPU cores)")  # fmt: skip
     parser.add_argument("--methods", help="comma-separated methods to run (all by default)")
     parser.add_argument("--seeds", type=int, default=SEEDED_METHODS_SEEDS,
                         help=f"seeds of methods {', '.join(SEEDED_METHODS)}")  # fmt: skip
