@@ -122,6 +122,12 @@ def test_each_stage_starts_from_the_previous_checkpoint(paper_run, built) -> Non
     assert [s["steps"] for s in summaries] == [2, 1, 2]
     final = (run / CHECKPOINT_NAME).read_bytes()
     assert final == (folders[-1] / CHECKPOINT_NAME).read_bytes()
+    # Each stage's held-out EPE and band EPE, side by side, as its summary.json has them.
+    table = printed.split("whole image / boundary band):\n", 1)[1].splitlines()[: len(stages)]
+    for index, (line, summary) in enumerate(zip(table, summaries, strict=True)):
+        after = summary["held_out_after"]
+        assert line.split() == [str(index + 1), stages[index].name, f"{after['epe_px']:.3f}",
+                                "/", f"{after['boundary_epe_px']:.3f}"]  # fmt: skip
 
 
 def test_scene_flow_stage_fits_the_dense_truth(paper_run) -> None:

@@ -25,6 +25,7 @@ preset's, and the "tiny" preset gets PAPER_TINY_EPOCHS a stage (a smoke budget f
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import re
 import shutil
@@ -34,6 +35,8 @@ from pathlib import Path
 
 from model.training import train
 from model.training.checkpoint import CHECKPOINT_NAME
+from model.training.train import SUMMARY_NAME
+from model.training.validate import BAND_EPE, WHOLE_EPE
 
 #: The shard set a stage reads when it names none (a plain `--shards DIR`).
 DEFAULT_SHARDS = "default"
@@ -219,5 +222,18 @@ def run(args: argparse.Namespace) -> int:
         Path(args.init) if args.init else None,
         Path(args.config) if args.config else None,
     )
+    print("\n".join(held_out_lines(SCHEDULES[args.schedule], Path(args.out))))
     print(f"schedule {args.schedule} done: {final}")
     return 0
+
+
+def held_out_lines(schedule: Sequence[Stage], out: Path) -> list[str]:
+    """One line a stage: its held-out disparity EPE and boundary-band EPE after it (px), read
+    from its summary.json, so that what each stage did to depth is seen side by side."""
+    lines = ["held-out disparity after each stage (EPE px, whole image / boundary band):"]
+    for index, stage in enumerate(schedule):
+        summary = json.loads((stage_folder(out, index, stage) / SUMMARY_NAME).read_text())
+        after = summary["held_out_after"] or {}
+        lines.append(f"  {index + 1} {stage.name:<10} {after.get(WHOLE_EPE, float('nan')):.3f} / "
+                     f"{after.get(BAND_EPE, float('nan')):.3f}")  # fmt: skip
+    return lines
