@@ -167,7 +167,7 @@ def test_a_tiny_ablation_writes_its_tables_json_and_figure(
     shared = json.loads((tmp_path / "shared" / "summary.json").read_text())
     assert shared["config"]["network"]["detection"] == "none" and shared["steps"] == 1
     continued = json.loads((tmp_path / "method_1/seed_0/continued/summary.json").read_text())
-    assert continued["steps"] == budget.joint_steps
+    assert continued["steps"] == budget.joint_steps and continued["batch_norm"] == "running"
     assert continued["init_checkpoint"] == str(tmp_path / "shared" / "checkpoint.pt")
     more = json.loads((tmp_path / "method_1/seed_0/continued_more/summary.json").read_text())
     assert more["steps"] == budget.warmup_steps and more["init_checkpoint"].endswith(

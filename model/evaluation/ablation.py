@@ -98,8 +98,9 @@ SHARED_FOLDER = "shared"
 #: The shared stage's settings (the "cpu" schedule's stage 1 rate; its steps are the budget's).
 DISPARITY_SETTINGS = ("network.detection=none", "lr_stage=pretrain")
 WARMUP_SETTINGS = ("freeze_stereo=true", "lr_stage=pretrain")
-#: Method 1's continuation: disparity only, at the joint stage's rate.
-CONTINUATION_SETTINGS = ("network.detection=none", "lr_stage=finetune")
+#: Method 1's continuation: disparity only, at the joint stage's rate and with its batch norm
+#: mode (running statistics), so that only the detection losses differ from a joint row's.
+CONTINUATION_SETTINGS = ("network.detection=none", "lr_stage=finetune", "batch_norm=running")
 #: Epochs a run may last at most; its steps are set by --max-steps (the budget).
 UNBOUNDED_EPOCHS = "epochs=1000"
 
