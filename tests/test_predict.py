@@ -189,6 +189,7 @@ def test_a_tiny_ablation_writes_its_tables_json_and_figure(
     assert figures["rmse_m"]["values"] == [figures["rmse_m"]["mean"]]
     text = report.read_text()
     assert "| 5: + select (RoISelect) | 1 |" in text and "network + fits" in text
+    assert "| 1: PSMNet (no detection) | network" not in text  # no detector, no AP rows
     assert (tmp_path / "ablation.png").stat().st_size > 5_000
     trained = tmp_path / "method_1/seed_0/continued_more/checkpoint.pt"
     stamp = trained.stat().st_mtime_ns

@@ -353,9 +353,12 @@ def depth_rows(result: dict[str, Any]) -> list[tuple[str, ...]]:
 
 
 def detection_rows(result: dict[str, Any]) -> list[tuple[str, ...]]:
-    """A row of DETECTION_HEADERS per method and result row (network, network + fits)."""
+    """A row of DETECTION_HEADERS per method with a detector and result row (network, network +
+    fits)."""
     rows = []
     for name, method in result["methods"].items():
+        if "network.detection=none" in method["settings"]:
+            continue  # no detector: no boxes to score
         f = method["figures"]
         paper = PAPER_ROWS[method_id(name)]
         for output in (NETWORK_ROW, FITS_ROW):
