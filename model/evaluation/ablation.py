@@ -110,12 +110,12 @@ class AblationBudget:
     """Steps of each part; `scale` multiplies all of them (ABLATION_BUDGET)."""
 
     disparity_steps: int = 840  # the shared stage 1, as the "cpu" schedule's (7 epochs of 120)
-    # Methods 2-9: detector modules on the fixed stereo network, then the whole network. 100 + 100
-    # fit the default within 2 hours on 2 cores (docs/results.md, "The ablation", from the times
-    # of its rows at 120 + 120: a warm-up step 1.17 s, a joint one 2.05 s, a disparity one 1.06 s
-    # with its held-out check, a scoring 160 s with detection and 100 s without, at bfloat16).
-    warmup_steps: int = 100
-    joint_steps: int = 100
+    # Methods 2-9: detector modules on the fixed stereo network, then the whole network. 80 + 80
+    # fit the default within 2 hours on 2 cores (docs/results.md, "The ablation", from its rows'
+    # times at 120 + 120: a detector row 218 s + 3.22 s a warm-up and joint step pair, a method-1
+    # row 200 s + 2.12 s a pair, so 14 rows take 2998 s + 41.8 s a pair; the shared stage 500 s).
+    warmup_steps: int = 80
+    joint_steps: int = 80
 
     def scaled(self, scale: float) -> AblationBudget:
         if scale <= 0:
