@@ -126,8 +126,10 @@ def test_each_stage_starts_from_the_previous_checkpoint(paper_run, built) -> Non
     table = printed.split("whole image / boundary band):\n", 1)[1].splitlines()[: len(stages)]
     for index, (line, summary) in enumerate(zip(table, summaries, strict=True)):
         after = summary["held_out_after"]
-        assert line.split() == [str(index + 1), stages[index].name, f"{after['epe_px']:.3f}",
-                                "/", f"{after['boundary_epe_px']:.3f}"]  # fmt: skip
+        figures = ["n/a"] if after is None else [f"{after['epe_px']:.3f}", "/",
+                                                 f"{after['boundary_epe_px']:.3f}"]  # fmt: skip
+        assert line.split() == [str(index + 1), stages[index].name, *figures]
+    assert any(s["held_out_after"] is not None for s in summaries)
 
 
 def test_scene_flow_stage_fits_the_dense_truth(paper_run) -> None:

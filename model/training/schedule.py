@@ -233,7 +233,7 @@ def held_out_lines(schedule: Sequence[Stage], out: Path) -> list[str]:
     lines = ["held-out disparity after each stage (EPE px, whole image / boundary band):"]
     for index, stage in enumerate(schedule):
         summary = json.loads((stage_folder(out, index, stage) / SUMMARY_NAME).read_text())
-        after = summary["held_out_after"] or {}
-        lines.append(f"  {index + 1} {stage.name:<10} {after.get(WHOLE_EPE, float('nan')):.3f} / "
-                     f"{after.get(BAND_EPE, float('nan')):.3f}")  # fmt: skip
+        after = summary["held_out_after"]  # None where the stage's shards hold no val frames
+        figures = "n/a" if after is None else f"{after[WHOLE_EPE]:.3f} / {after[BAND_EPE]:.3f}"
+        lines.append(f"  {index + 1} {stage.name:<10} {figures}")
     return lines
