@@ -80,19 +80,30 @@ def evaluated_model(synthetic_shards: Path, tmp_path_factory) -> dict:
 SMALL_SCALE, SMALL_MAX_DISPARITY, SMALL_FRAMES = 0.5, 96, 4
 
 
-@pytest.fixture(scope="session")
-def small_synthetic_shards(tmp_path_factory) -> Path:
-    """Shards (OUT/shards) of a small half-scale synthetic set (seed 0), one frame a shard."""
+def synthetic_shards_of(
+    tmp_path_factory, name: str, frames: int, seed: int, scale: float, max_disparity: int,
+    frames_per_shard: int, **synthetic,
+) -> Path:  # fmt: skip
+    """Shards (OUT/shards) of a generated synthetic set: frames at scale, seed, the grid's
+    max_disparity px, frames_per_shard frames a shard and a row group; synthetic: more
+    generate_synthetic_kitti arguments."""
     from pipeline.config import PipelineConfig, ShardConfig, VolumeGridConfig
     from pipeline.engine import RunOptions, run_pipeline
     from pipeline.io.kitti import discover_frames
     from pipeline.synthetic import generate_synthetic_kitti
 
-    root = tmp_path_factory.mktemp("small_synthetic_kitti")
-    generate_synthetic_kitti(root, num_frames=SMALL_FRAMES, seed=0, progress=False,
-                             scale=SMALL_SCALE)  # fmt: skip
-    out = tmp_path_factory.mktemp("small_synthetic_shards")
-    config = PipelineConfig(grid=VolumeGridConfig(max_disparity=SMALL_MAX_DISPARITY),
-                            shards=ShardConfig(frames_per_shard=1, row_group_frames=1))  # fmt: skip
+    root = tmp_path_factory.mktemp(f"{name}_kitti")
+    generate_synthetic_kitti(root, num_frames=frames, seed=seed, progress=False, scale=scale,
+                             **synthetic)  # fmt: skip
+    out = tmp_path_factory.mktemp(f"{name}_shards")
+    shards = ShardConfig(frames_per_shard=frames_per_shard, row_group_frames=frames_per_shard)
+    config = PipelineConfig(grid=VolumeGridConfig(max_disparity=max_disparity), shards=shards)
     run_pipeline(discover_frames(root), out, config, RunOptions(workers=1))
     return out / "shards"
+
+
+@pytest.fixture(scope="session")
+def small_synthetic_shards(tmp_path_factory) -> Path:
+    """Shards (OUT/shards) of a small half-scale synthetic set (seed 0), one frame a shard."""
+    return synthetic_shards_of(tmp_path_factory, "small_synthetic", SMALL_FRAMES, 0, SMALL_SCALE,
+                               SMALL_MAX_DISPARITY, 1)  # fmt: skip

@@ -23,12 +23,10 @@ from model.metrics.rotated_iou import iou_3d
 from model.network.stereo_net import StereoObjectMatchingNet
 from model.prediction.predict import Detections, result_labels
 from model.training.losses import compute_losses
-from pipeline.config import PipelineConfig, ShardConfig, VolumeGridConfig
-from pipeline.engine import RunOptions, run_pipeline
 from pipeline.geometry.boxes3d import bottom_centers
 from pipeline.geometry.calibration import Calibration
 from pipeline.geometry.uvd import pairwise_iou
-from pipeline.io.kitti import discover_frames
+from tests.conftest import synthetic_shards_of
 
 #: The synthetic frame is rendered at half KITTI's resolution with a 96 px disparity range.
 SCALE, MAX_DISPARITY = 0.5, 96
@@ -41,16 +39,8 @@ MIN_PROPOSAL_IOU, MIN_BOX_IOU_3D = 0.5, 0.5
 
 @pytest.fixture(scope="module")
 def half_resolution_shards(tmp_path_factory) -> Path:
-    from pipeline.synthetic import generate_synthetic_kitti
-
-    root = tmp_path_factory.mktemp("half_kitti")
-    generate_synthetic_kitti(root, num_frames=2, seed=3, val_fraction=0.5, progress=False,
-                             scale=SCALE)  # fmt: skip
-    out = tmp_path_factory.mktemp("half_shards")
-    config = PipelineConfig(grid=VolumeGridConfig(max_disparity=MAX_DISPARITY),
-                            shards=ShardConfig(frames_per_shard=2, row_group_frames=2))  # fmt: skip
-    run_pipeline(discover_frames(root), out, config, RunOptions(workers=1))
-    return out / "shards"
+    return synthetic_shards_of(tmp_path_factory, "half", 2, 3, SCALE, MAX_DISPARITY, 2,
+                               val_fraction=0.5)  # fmt: skip
 
 
 def crop_around_nearest_car(row, crop: tuple[int, int], stride: int) -> tuple[int, int]:
