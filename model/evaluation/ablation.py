@@ -143,7 +143,8 @@ def _train(shards: Path, out: Path, preset: str, steps: int, settings: Sequence[
     checkpoint = out / CHECKPOINT_NAME
     if checkpoint.is_file():
         return checkpoint
-    return run_stage(shards, out, preset, [UNBOUNDED_EPOCHS, *settings], init, max_steps=steps)
+    # Unbounded last: the joint stage's own epochs (make train's) must not cap a larger budget.
+    return run_stage(shards, out, preset, [*settings, UNBOUNDED_EPOCHS], init, max_steps=steps)
 
 
 def adopt_shared(source: Path, folder: Path, shards: Path) -> Path:
