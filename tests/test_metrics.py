@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from model.cli import main as model_main
+from model.metrics.box_errors import box_error_table, box_errors
 from model.metrics.depth import (
     depth_metrics,
     depth_metrics_from_disparity,
@@ -422,3 +423,31 @@ def test_depth_and_disparity_command_lines(tmp_path: Path, capsys) -> None:
     (tmp_path / "pred" / "000007.png").unlink()
     assert model_main(depth_args) == 2
     assert "pred/000007.png" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- box errors
+def test_box_errors_name_the_vertical_offset_and_the_missed_object() -> None:
+    """Ten cars at 30 m: nine detected 0.5 m too low (bottom y + 0.5), one missed. The bottom's
+    error and sign, the shares found and tight, and the 3D IoU with the truth's own vertical
+    extent are what the table must say; a perfect centre and size give zero errors."""
+    gt, det = scene(10)
+    frame = next(iter(det))
+    moved = det[frame].labels.location.copy()
+    moved[:, 1] += 0.5
+    kept = np.arange(9)
+    labels = det[frame].labels
+    shifted = objects(["Car"] * 9, labels.bbox[kept], moved[kept])
+    table = box_errors(gt, {frame: ScoredLabels(shifted, det[frame].score[kept])})
+    everything = table["all"]
+    assert everything["objects"] == 10 and everything["found"] == pytest.approx(0.9)
+    assert everything["abs_bottom_y_m"] == pytest.approx(0.5)
+    assert everything["bottom_y_bias_m"] == pytest.approx(0.5)
+    assert everything["abs_x_m"] == everything["abs_z_m"] == everything["abs_h_m"] == 0.0
+    assert everything["bev_iou"] == pytest.approx(1.0)
+    # Vertical overlap 1.0 of 1.5 m: 3D IoU (1.0) / (2.0) = 0.5, below 0.7; own vertical: 1.
+    assert everything["iou_3d"] == pytest.approx(0.5)
+    assert everything["3d_tight"] == 0.0 and everything["3d_tight_own_vertical"] == 1.0
+    assert table["20-40 m"]["objects"] == 10 and table["0-20 m"]["objects"] == 0
+    lines = box_error_table({"network": table})
+    assert any("| network | all | 10 | 0.90 |" in line for line in lines)
+    assert any("0.50 (+0.50)" in line for line in lines)

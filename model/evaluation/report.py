@@ -30,6 +30,7 @@ import torch
 from model.evaluation.figures import write_figures
 from model.flags import add_checkpoint_flag, add_device_flag, add_split_flags
 from model.metrics.boundary import BAND_PX, masked_truth, outline_band
+from model.metrics.box_errors import box_error_table, box_errors
 from model.metrics.depth import (
     MAX_DEPTH_M,
     MIN_DEPTH_M,
@@ -58,6 +59,8 @@ METRICS_NAME = "metrics.json"
 #: The two result rows of one checkpoint (result_rows).
 NETWORK_ROW = "network"
 FITS_ROW = "network + fits"
+#: The class whose boxes' errors the report breaks down (the paper's).
+ERRORS_CLASS = "Car"
 MODERATE = 1
 DEPTH_COLUMNS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3")
 #: The ground truths a depth table can use: LiDAR (gt_disparity/), dense (gt_dense_disparity/).
@@ -112,9 +115,14 @@ def score_predictions(pred_dir: Path, calibrations: dict[str, tuple[float, float
             band_truth.add(kind)
             band_depth.append(depth_metrics_from_disparity(band, pred, fu, baseline))
             band_disparity.append(disparity_metrics(band, pred))
-    detection = _detection_scores(pred_dir / RESULTS_FOLDER, gt_frames, classes)
+    detection, errors = _detection_scores(pred_dir / RESULTS_FOLDER, gt_frames, classes)
     own = pred_dir / NETWORK_RESULTS_FOLDER
-    detection_network = _detection_scores(own, gt_frames, classes) if own.is_dir() else None
+    detection_network = None
+    errors_by_output = {FITS_ROW: errors}
+    if own.is_dir():
+        detection_network, errors_by_output[NETWORK_ROW] = _detection_scores(
+            own, gt_frames, classes
+        )
     boundary = None
     if band_depth:
         boundary = {"frames": len(band_depth), "truth": " and ".join(sorted(band_truth)),
@@ -131,13 +139,20 @@ def score_predictions(pred_dir: Path, calibrations: dict[str, tuple[float, float
         "boundary": boundary,
         "detection": detection,
         "detection_network": detection_network,
+        "box_errors": errors_by_output,
     }
 
 
-def _detection_scores(results: Path, gt_frames: dict, classes: Sequence[str]) -> dict[str, Any]:
-    """KITTI AP of a folder of result files against the frames' labels."""
+def _detection_scores(
+    results: Path, gt_frames: dict, classes: Sequence[str]
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """KITTI AP of a folder of result files against the frames' labels, and its box errors
+    (model.metrics.box_errors) for Car, or the first class where Car is not labelled."""
     det_frames = {p.stem: read_results(p) for p in sorted(results.glob("*.txt"))}
-    return evaluate_kitti(gt_frames, det_frames, classes=tuple(classes))
+    cls = ERRORS_CLASS if ERRORS_CLASS in classes else classes[0]
+    return evaluate_kitti(gt_frames, det_frames, classes=tuple(classes)), box_errors(
+        gt_frames, det_frames, cls
+    )
 
 
 def dense_depth_scores(pred_dir: Path, calibrations: dict[str, tuple[float, float]],
@@ -273,6 +288,16 @@ def write_report(out_dir: Path, title: str, rows: dict[str, dict[str, Any]],
                   "only).", "", *vkitti2_table(rows), ""]  # fmt: skip
     lines += ["## Detection (moderate; AP40, AP11 in brackets)", ""]
     lines += [*detection_table(rows), ""]
+    errors = {(f"{name}: {output}" if len(rows) > 1 else output): table
+              for name, scores in rows.items()
+              for output, table in scores.get("box_errors", {}).items()}  # fmt: skip
+    if errors:
+        lines += [f"## Where the boxes lose overlap ({ERRORS_CLASS}, moderate and easy; "
+                  "model.metrics.box_errors)", "",
+                  "Each object matched to its detection of largest BEV IoU; medians of absolute "
+                  "errors (m, rad) over the objects found, median signed errors in brackets; "
+                  "the last column: the share at 3D IoU 0.7 with the object's own bottom and "
+                  "height.", "", *box_error_table(errors), ""]  # fmt: skip
     if figures:
         lines += ["## Figures", "", "Ground truth green, detections red with their scores; the "
                   "disparity error against the ground truth.", ""]  # fmt: skip
