@@ -98,7 +98,8 @@ def test_surface_depth_recovers_a_car_placed_a_level_off(synthetic_shards: Path)
 def test_footprint_fit_recovers_yaw_and_centre(synthetic_shards: Path) -> None:
     """Unoccluded labelled cars of real synthetic frames, their header yaw turned by a quarter
     turn (a car from behind taken for one side on) and their centre moved 0.6 m, are put back by
-    the footprint fitted to the frame's exact dense disparity (model.prediction.footprint_fit)."""
+    the footprint fitted to the frame's exact dense disparity (model.prediction.footprint_fit),
+    to a few cm."""
     yaw_errors, centre_errors, moved_errors = [], [], []
     paths = sorted((synthetic_shards / "val").glob("*.parquet"))
     for calib, objects, disparity, n, _ in _unoccluded_cars(paths):
@@ -117,3 +118,7 @@ def test_footprint_fit_recovers_yaw_and_centre(synthetic_shards: Path) -> None:
     assert np.median(yaw_errors) < 0.1, yaw_errors
     assert np.mean(np.array(yaw_errors) < 0.3) >= 0.75, yaw_errors
     assert np.median(centre_errors) < 0.5 * np.median(moved_errors), (centre_errors, moved_errors)
+    # The refined search (REFINEMENTS) on exact disparity: 2 cm and 0.3 degrees in the median
+    # here; the coarse grid alone gave 5 cm and 1.4 degrees, too loose for IoU 0.7.
+    assert np.median(centre_errors) < 0.035, centre_errors
+    assert np.median(yaw_errors) < 0.015, yaw_errors

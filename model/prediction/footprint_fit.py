@@ -34,6 +34,12 @@ YAW_STEPS = 36
 #: Centre candidates around each yaw's face-placed centre, along both of its axes (m): stray
 #: points move the faces, and the fit tells which placement explains the pixels.
 CENTRE_OFFSETS_M = (-1.0, -0.5, 0.0, 0.5, 1.0)
+#: Refinements around the coarse grid's best, each around the last one's best: (yaw half-range
+#: rad, yaws, centre offset half-range m, offsets along each axis). One, spanning a coarse step
+#: each way at 0.6 degrees and 2.5 cm: the truncated cost is not smooth, and on the recipe's
+#: val frames this one grid placed more cars within IoU 0.7 than two nested ones of a third of
+#: its cost (docs/results.md).
+REFINEMENTS = ((np.pi / 72, 9, 0.25, 21),)
 #: Share of the car's points below / above which a face is placed (robust to stray pixels).
 FACE_QUANTILE = 0.02
 #: A pixel's disparity error counts at most this much (px): outliers cost a constant. Tuned on the
@@ -163,25 +169,25 @@ def _ray_entry(
     return np.minimum(first, second), np.maximum(first, second)
 
 
-def fit_footprint(
+def _placement_costs(
     points_xz: np.ndarray,
     disparity: np.ndarray,
     is_car: np.ndarray,
-    width: float,
-    length: float,
-) -> FootprintFit:
-    """points_xz (P, 2) rect m and disparities (P,) px of one detection's pixels, is_car (P,)
-    bool (at least one), footprint width and length m -> the FootprintFit over YAW_STEPS yaws
-    in [0, pi) and CENTRE_OFFSETS_M around each yaw's face-placed centre."""
-    yaws = np.arange(YAW_STEPS) * (np.pi / YAW_STEPS)
+    size_wl: tuple[float, float],
+    yaws: np.ndarray,
+    offsets: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """points_xz (P, 2) rect m and disparities (P,) px, is_car (P,) bool, footprint (width,
+    length) m, yaws (K,) rad, offsets (O, 2) m along / across each yaw's face-placed centre ->
+    cost (K, O) mean truncated disparity error px, and the placements' centres along (K, O) and
+    across (K, O) m in each yaw's box frame."""
+    width, length = size_wl
     cos, sin = np.cos(yaws)[:, None], np.sin(yaws)[:, None]
     x, z = points_xz[None, :, 0], points_xz[None, :, 1]
     along = cos * x - sin * z  # (K, P) the box frame's x (length), rotate_y's inverse
     across = sin * x + cos * z  # (K, P) its z (width)
-    offsets = np.asarray(CENTRE_OFFSETS_M)
-    offset_a, offset_b = (g.ravel() for g in np.meshgrid(offsets, offsets, indexing="ij"))
-    centre_along = _near_face(along[:, is_car], length / 2)[:, None] + offset_a  # (K, O)
-    centre_across = _near_face(across[:, is_car], width / 2)[:, None] + offset_b
+    centre_along = _near_face(along[:, is_car], length / 2)[:, None] + offsets[:, 0]  # (K, O)
+    centre_across = _near_face(across[:, is_car], width / 2)[:, None] + offsets[:, 1]
     # Each pixel's ray from the camera (rect origin) through its point, in the box's frame.
     distance = np.hypot(points_xz[:, 0], points_xz[:, 1])
     direction_a, direction_b = (along / distance)[:, None], (across / distance)[:, None]
@@ -195,12 +201,42 @@ def fit_footprint(
     occluded = disparity > predicted + DISPARITY_TRUNCATION_PX  # something nearer hides it
     covered = np.where(occluded, OCCLUSION_COST * DISPARITY_TRUNCATION_PX, covered)
     error = np.where(hit, covered, np.where(is_car, DISPARITY_TRUNCATION_PX, 0.0))
-    cost = error.mean(axis=2)
+    return error.mean(axis=2), centre_along, centre_across
+
+
+def _offset_grid(values: np.ndarray) -> np.ndarray:
+    """values (n,) m -> (n * n, 2) every (along, across) pair of them."""
+    along, across = np.meshgrid(values, values, indexing="ij")
+    return np.stack([along.ravel(), across.ravel()], axis=1)
+
+
+def fit_footprint(
+    points_xz: np.ndarray,
+    disparity: np.ndarray,
+    is_car: np.ndarray,
+    width: float,
+    length: float,
+) -> FootprintFit:
+    """points_xz (P, 2) rect m and disparities (P,) px of one detection's pixels, is_car (P,)
+    bool (at least one), footprint width and length m -> the FootprintFit: the best of YAW_STEPS
+    yaws in [0, pi) and CENTRE_OFFSETS_M around each yaw's face-placed centre, then refined
+    around it by REFINEMENTS (the coarse grid alone leaves the centre up to a quarter of its
+    0.5 m steps off, which costs IoU 0.7)."""
+    coarse_yaws = np.arange(YAW_STEPS) * (np.pi / YAW_STEPS)
+    coarse_offsets = _offset_grid(np.asarray(CENTRE_OFFSETS_M))
+    args = (points_xz, disparity, is_car, (width, length))
+    yaws, offsets = coarse_yaws, coarse_offsets
+    cost, centre_along, centre_across = _placement_costs(*args, yaws, offsets)
     k, o = np.unravel_index(int(np.argmin(cost)), cost.shape)
-    c, s = cos[k, 0], sin[k, 0]
+    for yaw_range, yaw_count, offset_range, offset_count in REFINEMENTS:
+        yaws = yaws[k] + np.linspace(-yaw_range, yaw_range, yaw_count)
+        offsets = offsets[o] + _offset_grid(np.linspace(-offset_range, offset_range, offset_count))
+        cost, centre_along, centre_across = _placement_costs(*args, yaws, offsets)
+        k, o = np.unravel_index(int(np.argmin(cost)), cost.shape)
+    c, s = np.cos(yaws[k]), np.sin(yaws[k])
     a, b = centre_along[k, o], centre_across[k, o]
     centre = np.array([c * a + s * b, c * b - s * a])  # rotate_y back to rect
-    return FootprintFit(float(yaws[k]), centre)
+    return FootprintFit(float(np.mod(yaws[k], np.pi)), centre)
 
 
 def fit_box(
