@@ -86,7 +86,7 @@ def _paper_schedule() -> tuple[Stage, ...]:
 JOINT_STAGE_SETTINGS = (
     "freeze_stereo=false",
     "batch_norm=running",
-    "epochs=3",
+    "epochs=5",
     "lr_stage=finetune",
 )
 #: The schedules; "cpu" is the recipe `make train` runs on the synthetic set (docs/training.md): the
@@ -107,7 +107,7 @@ SCHEDULES: dict[str, tuple[Stage, ...]] = {
         ),
         Stage(
             "detector",
-            ("freeze_stereo=true", "epochs=5", "lr_decay_epochs=[3]", "lr_stage=pretrain"),
+            ("freeze_stereo=true", "epochs=8", "lr_decay_epochs=[6]", "lr_stage=pretrain"),
         ),
         Stage("joint", JOINT_STAGE_SETTINGS),
     ),
