@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import logging
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -69,8 +70,11 @@ def _generator_fingerprint(frames: int, seed: int, scale: float) -> str:
     return digest.hexdigest()
 
 
-def _generate(root: Path, frames: int, seed: int, scale: float = 1.0) -> None:
-    """Generate the synthetic set into root, unless the same one is already there."""
+def _generate(
+    root: Path, frames: int, seed: int, scale: float = 1.0, workers: int | None = None
+) -> None:
+    """Generate the synthetic set into root (workers processes, default the core count), unless
+    the same one is already there."""
     from pipeline.synthetic import generate_synthetic_kitti
 
     marker = root / SYNTHETIC_MARKER
@@ -79,7 +83,9 @@ def _generate(root: Path, frames: int, seed: int, scale: float = 1.0) -> None:
         print(f"synthetic KITTI set in {root} is current; not generating it again")
         return
     marker.unlink(missing_ok=True)
-    summary = generate_synthetic_kitti(root, num_frames=frames, seed=seed, scale=scale)
+    summary = generate_synthetic_kitti(
+        root, num_frames=frames, seed=seed, scale=scale, workers=workers or os.cpu_count() or 1
+    )
     marker.write_text(fingerprint)
     log.info("synthetic KITTI: %s", summary)
 
@@ -93,7 +99,7 @@ def command_run(args: argparse.Namespace) -> int:
     elif args.data is None:
         data = out / SYNTHETIC_FOLDER
         print(f"no DATA given: using {args.synthetic_frames} synthetic KITTI frames in {data}")
-        _generate(data, args.synthetic_frames, args.seed, args.synthetic_scale)
+        _generate(data, args.synthetic_frames, args.seed, args.synthetic_scale, args.workers)
     else:
         data = Path(args.data)
     config = _config_from_args(args)

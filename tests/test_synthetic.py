@@ -127,6 +127,25 @@ def test_same_seed_same_bytes_and_frames_independent_of_count(
         assert mine[folder] != theirs[folder], folder
 
 
+def test_worker_processes_write_the_same_bytes_and_counts(dataset: Path, tmp_path: Path) -> None:
+    """Frames rendered by two worker processes, handed back in chunks, are written in index order
+    with the bytes and label counts of the one-process run (the dataset fixture)."""
+    pooled = tmp_path / "pooled"
+    summary = generate_synthetic_kitti(
+        pooled, num_frames=NUM_FRAMES, seed=SEED, progress=False, workers=2
+    )
+    for stem in frame_ids():
+        assert frame_bytes(pooled, stem) == frame_bytes(dataset, stem), stem
+    labelled = sum(
+        len((dataset / "training" / "label_2" / f"{stem}.txt").read_text().splitlines())
+        for stem in frame_ids()
+    )
+    assert sum(summary.objects_per_class.values()) == labelled
+    assert (pooled / "ImageSets" / "val.txt").read_bytes() == (
+        dataset / "ImageSets" / "val.txt"
+    ).read_bytes()
+
+
 def test_bad_arguments_raise(tmp_path: Path) -> None:
     with pytest.raises(ValueError):
         generate_synthetic_kitti(tmp_path, num_frames=0, progress=False)

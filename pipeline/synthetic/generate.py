@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import time
 from collections import Counter
+from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -127,6 +129,33 @@ def render_frame(
     )
 
 
+#: Frames a worker process renders per task: enough to hide the hand-over, few enough to keep
+#: both workers busy to the end of a small set.
+FRAMES_PER_TASK = 4
+
+
+def encoded_frame(
+    seed: int, index: int, lidar_noise_std_m: float, scale: float
+) -> tuple[FrameFiles, tuple[str, ...]]:
+    """render_frame's frame as its files, and its label types (what a worker sends back)."""
+    frame = render_frame(seed, index, lidar_noise_std_m, scale)
+    return frame.encode(), frame.labels.type
+
+
+def _encoded_frames(
+    seed: int, num_frames: int, lidar_noise_std_m: float, scale: float, workers: int
+) -> Iterator[tuple[FrameFiles, tuple[str, ...]]]:
+    """encoded_frame of every index, in index order; rendered by `workers` processes when more
+    than one (frames depend on (seed, index) alone, so the bytes do not change)."""
+    arguments = ([seed] * num_frames, range(num_frames), [lidar_noise_std_m] * num_frames,
+                 [scale] * num_frames)  # fmt: skip
+    if workers <= 1:
+        yield from map(encoded_frame, *arguments)
+        return
+    with ProcessPoolExecutor(workers) as pool:
+        yield from pool.map(encoded_frame, *arguments, chunksize=FRAMES_PER_TASK)
+
+
 def generate_synthetic_kitti(
     root: Path,
     num_frames: int = 32,
@@ -136,9 +165,11 @@ def generate_synthetic_kitti(
     *,
     lidar_noise_std_m: float = 0.0,
     scale: float = 1.0,
+    workers: int = 1,
 ) -> SyntheticSummary:
     """Write num_frames synthetic frames in the KITTI 3D object layout under root (see
-    pipeline.synthetic.writer) and the ImageSets split; same arguments -> identical bytes.
+    pipeline.synthetic.writer) and the ImageSets split, rendered by `workers` processes; same
+    arguments (whatever the workers) -> identical bytes.
 
     Existing frames are overwritten; a root holding frames numbered num_frames or more (an
     earlier, longer run) is refused, so the folder never mixes two runs.
@@ -156,12 +187,12 @@ def generate_synthetic_kitti(
         raise ValueError(f"{root} already holds frames beyond {num_frames}, e.g. {stale[0]}")
     start = time.perf_counter()
     counts: Counter[str] = Counter()
-    for index in tqdm(
-        range(num_frames), desc="synthetic KITTI", unit="frame", disable=not progress
+    frames = _encoded_frames(seed, num_frames, lidar_noise_std_m, scale, workers)
+    for index, (files, types) in enumerate(
+        tqdm(frames, total=num_frames, desc="synthetic KITTI", unit="frame", disable=not progress)
     ):
-        frame = render_frame(seed, index, lidar_noise_std_m, scale)
-        counts.update(frame.labels.type)
-        write_frame(root, index, frame.encode())
+        counts.update(types)
+        write_frame(root, index, files)
     split_rng = np.random.default_rng(np.random.SeedSequence([seed, SPLIT_STREAM]))
     train, val = split_frames(num_frames, val_fraction, split_rng)
     write_image_sets(root, train, val)
