@@ -19,6 +19,11 @@ from it, removes shard files it does not list (a rerun never trusts them), and w
 last (not when a stage failed: see pipeline.runner). A rerun keeps a listed shard whose size is
 as listed, and with RunOptions.verify only one whose content digest is too; others are rebuilt.
 
+OUT may be an object store's URI (pipeline.io.store): the same steps, each through the store:
+shards staged on local disk and uploaded under their final names (a Ray worker uploads its own,
+so the nodes share no filesystem), the journal an object a shard, the manifest, _SUCCESS last.
+The input frames are read from local disk (every node's, for Ray).
+
 Frames lost to a stage's bug are listed, with tracebacks, in OUT/errors.jsonl and counted apart
 (RunSummary.frames_failed). An OUT that cannot take the output (full, read-only, not writable)
 ends the run with OutputFolderError naming OUT, the file and what is wrong; nothing partial is left
@@ -55,6 +60,7 @@ from pipeline.io.manifest import (
     write_quarantine,
 )
 from pipeline.io.shards import OutputError, finish_file, load_arrow_conversion, output_problem
+from pipeline.io.store import Location, StoreError, StorePath
 from pipeline.runner import SHARDS_FOLDER, ShardOutcome, build_shard_task, plan_shards
 from schemas.frames import SCHEMA_VERSION
 
@@ -286,7 +292,7 @@ def _ray(tasks, previous, config, out_dir, options, bar) -> Iterator[ShardOutcom
                     try:
                         outcome = ray.get(ref)
                     except ray.exceptions.RayTaskError as error:
-                        if isinstance(error.cause, OutputError):
+                        if isinstance(error.cause, OutputError | StoreError):
                             raise error.cause from None  # one line, not the remote traceback
                         raise
                     yield outcome
@@ -309,7 +315,7 @@ class OutputFolderError(Exception):
 
 
 def run_pipeline(
-    refs: Sequence[FrameRef], out_dir: Path, config: PipelineConfig, options: RunOptions
+    refs: Sequence[FrameRef], out_dir: Location, config: PipelineConfig, options: RunOptions
 ) -> RunSummary:
     """Build every shard of these frames under OUT/shards; see the module docstring.
     OutputFolderError when OUT cannot take the output."""
@@ -323,7 +329,7 @@ def run_pipeline(
         raise as_output_folder_error(out_dir, error) from None
 
 
-def as_output_folder_error(out_dir: Path, error: OSError) -> Exception:
+def as_output_folder_error(out_dir: Location, error: OSError) -> Exception:
     """An OSError met writing under OUT -> the OutputFolderError saying so in one line, or the
     error itself when it is not about OUT taking the output (a bug, to be raised as it is)."""
     problem = output_problem(error)
@@ -333,18 +339,28 @@ def as_output_folder_error(out_dir: Path, error: OSError) -> Exception:
     return OutputFolderError(_out_problem(out_dir, where, problem))
 
 
-def _out_problem(out_dir: Path, path: str | Path, problem: str) -> str:
+def _out_problem(out_dir: Location, path: str | Location, problem: str) -> str:
     """One line: "OUT <out> cannot take the output: writing <file, relative to OUT>: <problem>"."""
     head = f"OUT {out_dir} cannot take the output"
-    try:
-        where = Path(path).relative_to(out_dir).as_posix()
-    except ValueError:
-        where = str(path)
+    where = _relative_name(out_dir, path)
     return f"{head}: {problem}" if where == "." else f"{head}: writing {where}: {problem}"
 
 
+def _relative_name(out_dir: Location, path: str | Location) -> str:
+    """path below OUT as a relative name ("." for OUT itself), or whole when it is elsewhere."""
+    if isinstance(out_dir, StorePath):
+        root, text = str(out_dir), str(path)
+        if text == root:
+            return "."
+        return text[len(root) + 1 :] if text.startswith(root + "/") else text
+    try:
+        return Path(path).relative_to(out_dir).as_posix()
+    except ValueError:
+        return str(path)
+
+
 def _run(
-    refs: Sequence[FrameRef], out_dir: Path, config: PipelineConfig, options: RunOptions
+    refs: Sequence[FrameRef], out_dir: Location, config: PipelineConfig, options: RunOptions
 ) -> RunSummary:
     start = time.perf_counter()
     shards_dir = out_dir / SHARDS_FOLDER

@@ -37,6 +37,7 @@ from pipeline.io.manifest import (
 from pipeline.io.manifest import inputs_hash as compute_inputs_hash
 from pipeline.io.rows import frame_row
 from pipeline.io.shards import PendingFile, ShardWriter
+from pipeline.io.store import Location
 from pipeline.memory import keep_freed_memory
 from schemas.frames import SCHEMA_VERSION
 from stages import STAGES
@@ -60,8 +61,9 @@ class ShardTask:
         """The shard's path under OUT/shards: "<split>/<split>-NNNNN.parquet"."""
         return f"{self.split}/{self.split}-{self.index:05d}.parquet"
 
-    def path(self, out_dir: Path) -> Path:
-        """Where the shard lives: OUT/shards/<split>/<split>-NNNNN.parquet."""
+    def path(self, out_dir: Location) -> Location:
+        """Where the shard lives: OUT/shards/<split>/<split>-NNNNN.parquet (OUT a folder or an
+        object store's prefix)."""
         return out_dir / SHARDS_FOLDER / self.relative_path
 
 
@@ -159,7 +161,7 @@ def _frame_result(
 def build_shard_task(
     task: ShardTask,
     config: PipelineConfig,
-    out_dir: Path,
+    out_dir: Location,
     previous: ShardEntry | None = None,
     force: bool = False,
     on_frame: Callable[[], None] | None = None,
@@ -183,7 +185,7 @@ def build_shard_task(
 def _build_shard(
     task: ShardTask,
     config: PipelineConfig,
-    out_dir: Path,
+    out_dir: Location,
     previous: ShardEntry | None,
     force: bool,
     on_frame: Callable[[], None] | None,

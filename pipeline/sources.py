@@ -26,14 +26,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import pyarrow.parquet as pq
-
 from pipeline.io.errors import InputError
 from pipeline.io.kitti_raw import discover_raw
 from pipeline.io.manifest import SELECTION_NAME, RunLock
 from pipeline.io.refs import DATASETS, KITTI_OBJECT, KITTI_RAW, SCENEFLOW, VKITTI2, FrameRef
 from pipeline.io.sceneflow import discover_sceneflow
-from pipeline.io.shards import atomic_write_bytes, list_shards
+from pipeline.io.shards import atomic_write_bytes, list_shards, read_shard_columns
 from pipeline.io.splits import (
     DevkitFiles,
     RawSelection,
@@ -42,6 +40,7 @@ from pipeline.io.splits import (
     select_raw_frames,
     split_name_for,
 )
+from pipeline.io.store import Location
 from pipeline.io.vkitti2 import discover_vkitti2
 from pipeline.runner import SHARDS_FOLDER
 from pipeline.synthetic.layouts import (
@@ -185,7 +184,9 @@ def source_frames(args: argparse.Namespace, out: Path) -> SourceFrames:
     raise ValueError(f"unknown source {args.source!r}")
 
 
-def record_selection(out: Path, source: str, data: Path, selection: RawSelection | None) -> None:
+def record_selection(
+    out: Location, source: str, data: Path, selection: RawSelection | None
+) -> None:
     """Write OUT/shards/_selection.json (atomically) for the manifest to embed; a kitti-object
     run removes one an earlier run of another source left. Done holding OUT/.lock, so a run that
     another one holds the folder against fails here (RunLockError) and touches nothing; the lock
@@ -202,13 +203,13 @@ def record_selection(out: Path, source: str, data: Path, selection: RawSelection
         atomic_write_bytes(path, text.encode())
 
 
-def source_report(out: Path, selection: RawSelection | None) -> list[str]:
+def source_report(out: Location, selection: RawSelection | None) -> list[str]:
     """Summary lines: what the split lists chose, and the dense ground truth in the shards."""
     lines = list(selection.summary_lines()) if selection is not None else []
     files = list_shards(out / SHARDS_FOLDER)
     frames = pixels = dropped = 0
     for path in files:
-        table = pq.read_table(path, columns=["num_dense_pixels", "num_dense_dropped"])
+        table = read_shard_columns(path, ["num_dense_pixels", "num_dense_dropped"])
         valid = [v for v in table.column("num_dense_pixels").to_pylist() if v is not None]
         frames += len(valid)
         pixels += sum(valid)

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import xxhash
 
+from pipeline.io.store import Location, StorePath
+
 #: Bytes file_digest reads at a time (256 KiB measured as fast as whole-file reads).
 _DIGEST_CHUNK = 1 << 18
 _RECORDED: ContextVar[dict[Path, str] | None] = ContextVar("recorded_input_digests", default=None)
@@ -34,13 +36,18 @@ def bytes_digest(data: bytes) -> str:
     return xxhash.xxh3_128(data).hexdigest()
 
 
-def file_digest(path: Path, chunk: int = _DIGEST_CHUNK) -> str:
+def file_digest(path: Location, chunk: int = _DIGEST_CHUNK) -> str:
     """The content digest of a file's bytes, hex (32 digits), read in `chunk`-byte reads into
-    one buffer.
+    one buffer (an object in a store: streamed in `chunk`-byte reads).
 
     readinto a buffer of _DIGEST_CHUNK bytes: reading fresh 1 MiB bytes objects instead took
     1.0 ms for a 1.6 MB velodyne scan here (each a new large allocation), this 0.18 ms."""
     digest = new_digest()
+    if isinstance(path, StorePath):
+        with path.reading() as stream:
+            while data := stream.read(chunk):
+                digest.update(data)
+        return digest.hexdigest()
     view = memoryview(bytearray(chunk))
     with open(path, "rb", buffering=0) as handle:
         while count := handle.readinto(view):

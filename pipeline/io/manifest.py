@@ -4,6 +4,9 @@
   ShardEntry), appended and fsynced once the shard is durable and in place (ShardJournal): the
   bytes a run writes to record its shards grow linearly with them, and a killed run leaves the
   journal from which a rerun knows what is done. A torn last line (killed mid-append) is ignored.
+  An object store has no append: there the journal is an object a shard,
+  OUT/shards/_journal/<split>/<shard>.parquet.json, holding the same line, put once the shard's
+  upload has completed.
 - OUT/shards/_manifest.json: every shard's frames, rows, bytes, content digest, and the hashes of
   the configuration and of the input files that made it, written atomically once, at the end of a
   run, from the earlier manifest and the journal (which is then removed); in sorted order and
@@ -19,7 +22,13 @@
   on disk, excluded by the overlap filter), written by the command line; the manifest embeds it
   under "selection".
 - OUT/shards/_SUCCESS: written last, only when every shard is built and no stage failed.
-- OUT/.lock: held (flock) for the whole run; the kernel drops it when the process dies.
+- OUT/.lock: held (flock) for the whole run; the kernel drops it when the process dies. For an
+  OUT in an object store, a local file (pipeline.io.store.local_work_dir): it keeps runs on this
+  machine apart, not runs on two machines.
+
+On an object store the order of commits is the same: shards under their final names (each
+visible once its upload completes), the journal, the manifest, _SUCCESS last; a rerun trusts no
+object that the manifest or journal does not list.
 """
 
 from __future__ import annotations
@@ -43,9 +52,13 @@ from pipeline.io.shards import (
     list_shards,
     output_problem,
 )
+from pipeline.io.store import Location, StorePath, file_size, local_work_dir, staged_files
 
 MANIFEST_NAME = "_manifest.json"
 JOURNAL_NAME = "_journal.jsonl"
+#: The journal in an object store: a folder of an object a shard.
+JOURNAL_FOLDER = "_journal"
+JOURNAL_SUFFIX = ".json"
 SUCCESS_NAME = "_SUCCESS"
 QUARANTINE_NAME = "quarantine.jsonl"
 ERRORS_NAME = "errors.jsonl"
@@ -139,14 +152,14 @@ def inputs_hash(frames: Iterable[FrameRef], known: Mapping[Path, str] | None = N
     return digest.hexdigest()
 
 
-def read_manifest(shards_dir: Path) -> dict[str, ShardEntry]:
+def read_manifest(shards_dir: Location) -> dict[str, ShardEntry]:
     """The entries by shard path of the manifest and, over them, of the journal a run left
     (read_journal); empty when there is neither, the manifest is unreadable or of another
     MANIFEST_VERSION."""
     return {**read_compacted_manifest(shards_dir), **read_journal(shards_dir)}
 
 
-def read_compacted_manifest(shards_dir: Path) -> dict[str, ShardEntry]:
+def read_compacted_manifest(shards_dir: Location) -> dict[str, ShardEntry]:
     """The entries of _manifest.json alone, by shard path; empty when there is none, it is
     unreadable or of another MANIFEST_VERSION."""
     path = shards_dir / MANIFEST_NAME
@@ -159,17 +172,19 @@ def read_compacted_manifest(shards_dir: Path) -> dict[str, ShardEntry]:
         return {}
 
 
-def read_journal(shards_dir: Path) -> dict[str, ShardEntry]:
+def read_journal(shards_dir: Location) -> dict[str, ShardEntry]:
     """The entries of a run's journal by shard path, a later line over an earlier one; empty
     when there is none. A line that does not parse is left out: only the last can be torn (a
     kill in the middle of its append), and its shard is then rebuilt."""
-    path = shards_dir / JOURNAL_NAME
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        return {}
+    if isinstance(shards_dir, StorePath):
+        lines = _journal_object_lines(shards_dir)
+    else:
+        try:
+            lines = (shards_dir / JOURNAL_NAME).read_text().splitlines()
+        except FileNotFoundError:
+            return {}
     entries: dict[str, ShardEntry] = {}
-    for line in text.splitlines():
+    for line in lines:
         try:
             entry = ShardEntry.from_json(json.loads(line))
         except (json.JSONDecodeError, KeyError, TypeError, AttributeError):
@@ -178,14 +193,30 @@ def read_journal(shards_dir: Path) -> dict[str, ShardEntry]:
     return entries
 
 
+def _journal_object_lines(shards_dir: StorePath) -> list[str]:
+    """The lines of an object store's journal objects, in path order (one a shard: no two name
+    the same shard)."""
+    folder = shards_dir / JOURNAL_FOLDER
+    lines = []
+    for path in sorted(folder.files()):
+        if path.name.endswith(JOURNAL_SUFFIX):
+            try:
+                lines.extend(path.read_text().splitlines())
+            except FileNotFoundError:  # removed by a run compacting it since the listing
+                continue
+    return lines
+
+
 class ShardJournal:
-    """OUT/shards/_journal.jsonl: an entry a line, appended and fsynced as each shard is done.
+    """OUT/shards/_journal.jsonl: an entry a line, appended and fsynced as each shard is done (in
+    an object store: an object a shard, _journal/<shard path>.json, put whole).
 
     `bytes_written` counts what this journal appended (a run's record of its shards costs
     O(shards) bytes; the manifest written once at the end adds as much again).
     """
 
-    def __init__(self, shards_dir: Path) -> None:
+    def __init__(self, shards_dir: Location) -> None:
+        self.shards_dir = shards_dir
         self.path = shards_dir / JOURNAL_NAME
         self.bytes_written = 0
         self._created = False
@@ -193,6 +224,11 @@ class ShardJournal:
     def append(self, entry: ShardEntry) -> None:
         """Append the entry's line and make it durable (OutputError when OUT refuses it)."""
         data = (entry.manifest_line + "\n").encode()
+        if isinstance(self.shards_dir, StorePath):
+            name = f"{entry.path}{JOURNAL_SUFFIX}"
+            atomic_write_bytes(self.shards_dir / JOURNAL_FOLDER / name, data)
+            self.bytes_written += len(data)
+            return
         try:
             fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666)
             try:
@@ -214,6 +250,9 @@ class ShardJournal:
 
     def remove(self) -> None:
         """Delete the journal, once a manifest lists all of it."""
+        if isinstance(self.shards_dir, StorePath):
+            (self.shards_dir / JOURNAL_FOLDER).remove_tree()
+            return
         self.path.unlink(missing_ok=True)
 
 
@@ -226,7 +265,7 @@ class ManifestWriter:
     ShardEntry.manifest_line). `bytes_written` counts what this writer wrote.
     """
 
-    def __init__(self, shards_dir: Path, config_hash: str) -> None:
+    def __init__(self, shards_dir: Location, config_hash: str) -> None:
         self.path = shards_dir / MANIFEST_NAME
         head: dict[str, Any] = {"manifest_version": MANIFEST_VERSION, "config_hash": config_hash}
         selection = shards_dir / SELECTION_NAME
@@ -246,14 +285,14 @@ class ManifestWriter:
         self.bytes_written += len(data)
 
 
-def write_quarantine(out_dir: Path, records: Iterable[QuarantineRecord]) -> None:
+def write_quarantine(out_dir: Location, records: Iterable[QuarantineRecord]) -> None:
     """Atomically write OUT/quarantine.jsonl, one record a line, sorted by source."""
     ordered = sorted(records, key=lambda r: (r.split, r.source))
     text = "".join(json.dumps(asdict(r), sort_keys=True) + "\n" for r in ordered)
     atomic_write_bytes(out_dir / QUARANTINE_NAME, text.encode())
 
 
-def write_errors(out_dir: Path, records: Iterable[ErrorRecord]) -> None:
+def write_errors(out_dir: Location, records: Iterable[ErrorRecord]) -> None:
     """Atomically write OUT/errors.jsonl, one record a line sorted by source; remove it when there
     are none (a rerun after the fix leaves no stale errors behind)."""
     ordered = sorted(records, key=lambda r: (r.split, r.source))
@@ -266,7 +305,7 @@ def write_errors(out_dir: Path, records: Iterable[ErrorRecord]) -> None:
 
 
 def entry_is_current(
-    shards_dir: Path,
+    shards_dir: Location,
     entry: ShardEntry | None,
     config_hash: str,
     inputs: str,
@@ -280,21 +319,27 @@ def entry_is_current(
     if entry.config_hash != config_hash or entry.inputs_hash != inputs:
         return False
     path = shards_dir / entry.path
-    if not path.is_file() or path.stat().st_size != entry.bytes:
+    if file_size(path) != entry.bytes:
         return False
     return not verify or file_digest(path) == entry.xxh3_128
 
 
-def remove_temporaries(shards_dir: Path) -> int:
-    """Delete temporaries left by a killed run (dot-prefixed *.tmp-* files); returns the count."""
+def remove_temporaries(shards_dir: Location) -> int:
+    """Delete temporaries left by a killed run (dot-prefixed *.tmp-* files; for an object
+    store, the staging files of its shards on this machine); returns the count."""
     removed = 0
-    for path in shards_dir.rglob(f"{TEMPORARY_PREFIX}*.tmp-*"):
+    found = (
+        staged_files(shards_dir, TEMPORARY_PREFIX)
+        if isinstance(shards_dir, StorePath)
+        else shards_dir.rglob(f"{TEMPORARY_PREFIX}*.tmp-*")
+    )
+    for path in found:
         path.unlink(missing_ok=True)
         removed += 1
     return removed
 
 
-def remove_unlisted_shards(shards_dir: Path, entries: Mapping[str, ShardEntry]) -> int:
+def remove_unlisted_shards(shards_dir: Location, entries: Mapping[str, ShardEntry]) -> int:
     """Delete the shard files under shards_dir that `entries` do not list (left from another
     run or configuration, or copied in): no reader or rerun would trust them. Returns the count."""
     removed = 0
@@ -310,10 +355,13 @@ class RunLockError(RuntimeError):
 
 
 class RunLock:
-    """An exclusive, non-blocking flock on OUT/.lock for the lifetime of a run."""
+    """An exclusive, non-blocking flock on OUT/.lock for the lifetime of a run (an OUT in an
+    object store: on a local file of this machine, local_work_dir)."""
 
-    def __init__(self, out_dir: Path) -> None:
-        self.path = out_dir / LOCK_NAME
+    def __init__(self, out_dir: Location) -> None:
+        self.out_dir = out_dir
+        local = local_work_dir(out_dir) if isinstance(out_dir, StorePath) else out_dir
+        self.path = local / LOCK_NAME
         self._handle: IO[str] | None = None
 
     def __enter__(self) -> RunLock:
@@ -325,8 +373,9 @@ class RunLock:
             handle.seek(0)
             holder = handle.read().strip() or "unknown"
             handle.close()
+            where = self.path if isinstance(self.out_dir, Path) else f"{self.out_dir} ({self.path})"
             raise RunLockError(
-                f"{self.path}: another run (pid {holder}) is writing to this output folder; "
+                f"{where}: another run (pid {holder}) is writing to this output folder; "
                 "wait for it to finish or choose another OUT"
             ) from None
         handle.seek(0)

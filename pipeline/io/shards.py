@@ -15,6 +15,10 @@ says how large the whole shard is.
 
 The shard's content digest (pipeline.io.digests) is taken from the bytes as they are written.
 
+On an object store (pipeline.io.store) there is no rename: the shard is written the same way to a
+local staging file (store.staging_path) and uploaded under its final name by finish_file; the
+object is visible only once the upload completes, so the guarantee is the same.
+
 A writer opened with durable=False leaves the finished temporary unsynced and un-renamed and
 says so in `pending` (PendingFile); finish_file then makes it durable and renames it, on
 another thread or in another process of the same machine. The engine does this so that a
@@ -35,11 +39,21 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.dataset as ds
+import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
 from pipeline import __version__
 from pipeline.config import PipelineConfig
 from pipeline.io.digests import new_digest
+from pipeline.io.store import (
+    Location,
+    StoreError,
+    StorePath,
+    location,
+    staging_dir,
+    staging_path,
+)
 from schemas.frames import (
     DELTA_COLUMNS,
     METADATA_KEY,
@@ -70,7 +84,7 @@ class OutputError(Exception):
     path: the file; problem: what is wrong, one line. Picklable, so it crosses process pools.
     """
 
-    def __init__(self, path: str | Path, problem: str) -> None:
+    def __init__(self, path: str | Location, problem: str) -> None:
         super().__init__(str(path), problem)
         self.path = str(path)
         self.problem = problem
@@ -80,7 +94,10 @@ class OutputError(Exception):
 
 
 def output_problem(error: BaseException) -> str | None:
-    """What an exception says about OUT (OUTPUT_PROBLEMS), or None when it is something else."""
+    """What an exception says about OUT (OUTPUT_PROBLEMS, or an object store's StoreError), or
+    None when it is something else."""
+    if isinstance(error, StoreError):
+        return error.reason
     return OUTPUT_PROBLEMS.get(error.errno) if isinstance(error, OSError) else None
 
 
@@ -107,14 +124,18 @@ def _full_disk_problem(folder: Path, needed: int) -> str:
     )
 
 
-def _as_output_error(path: Path, error: OSError, needed: int | None = None) -> OutputError | None:
+def _as_output_error(
+    path: Location, error: OSError, needed: int | None = None
+) -> OutputError | None:
     """The OutputError an OSError writing `path` (`needed` bytes, if known) amounts to, or None
-    when the error is not about OUT."""
+    when the error is not about OUT. A full device under an object's path is its staging
+    folder's."""
     problem = output_problem(error)
     if problem is None:
         return None
     if needed is not None and error.errno in _FULL:
-        problem = _full_disk_problem(path.parent, needed)
+        folder = path.parent if isinstance(path, Path) else staging_dir()
+        problem = _full_disk_problem(folder, needed)
     return OutputError(path, problem)
 
 
@@ -135,10 +156,13 @@ def frame_schema(config: PipelineConfig) -> pa.Schema:
     return build_frame_schema(shard_metadata(config))
 
 
-def list_shards(shards: str | Path, splits: Sequence[str] | None = None) -> list[Path]:
-    """The shard files (*.parquet) under shards, sorted: of the named split folders, or of every
-    folder below it when splits is None. Temporaries of a write in progress are left out."""
-    root = Path(shards)
+def list_shards(shards: str | Location, splits: Sequence[str] | None = None) -> list[Location]:
+    """The shard files (*.parquet) under shards (a folder or an object store's prefix), sorted:
+    of the named split folders, or of every folder below it when splits is None. Temporaries of
+    a write in progress are left out."""
+    root = location(shards)
+    if isinstance(root, StorePath):
+        return list(_store_shard_sizes(root, splits))
     candidates = (
         root.rglob("*.parquet")
         if splits is None
@@ -147,22 +171,58 @@ def list_shards(shards: str | Path, splits: Sequence[str] | None = None) -> list
     return sorted(p for p in candidates if not p.name.startswith(TEMPORARY_PREFIX))
 
 
+def shard_sizes(shards: str | Location, splits: Sequence[str] | None = None) -> dict[Location, int]:
+    """list_shards' files -> their sizes in bytes (on an object store, from the one listing
+    rather than a request a shard)."""
+    root = location(shards)
+    if isinstance(root, StorePath):
+        return _store_shard_sizes(root, splits)
+    return {path: path.stat().st_size for path in list_shards(root, splits)}
+
+
+def _store_shard_sizes(root: StorePath, splits: Sequence[str] | None) -> dict[Location, int]:
+    """shard_sizes under an object store's prefix: every depth when splits is None, else the
+    objects directly in each split's folder (as a glob of the folder)."""
+    folders = [root] if splits is None else [root / split for split in splits]
+    sizes: dict[Location, int] = {}
+    for folder in folders:
+        for path, size in folder.files().items():
+            below = path.relative_to(folder)
+            direct = splits is None or len(below.parts) == 1
+            if (
+                direct
+                and path.name.endswith(".parquet")
+                and not path.name.startswith(TEMPORARY_PREFIX)
+            ):
+                sizes[path] = size
+    return dict(sorted(sizes.items()))
+
+
 #: Footers read by this process, by (path, size, mtime, inode): the shard-set check on opening
 #: (pipeline.io.shard_set) and the readers after it then read each footer once between them. A
-#: footer is a function of the file's bytes; a file rewritten since has another key.
-_FOOTERS: dict[tuple[Path, int, int, int], pq.FileMetaData] = {}
+#: footer is a function of the file's bytes; a file rewritten since has another key (an object
+#: in a store: its size and modification time, inode 0; S3 keeps the time to the second, so an
+#: object rewritten within the second at the same size would be missed: no reader reads a set
+#: while a run rewrites it, since _SUCCESS is gone until the run ends).
+_FOOTERS: dict[tuple[Location, int, int, int], pq.FileMetaData] = {}
 #: Footers kept at most (a KITTI shard's is about 30 kB in memory).
 _FOOTERS_KEPT = 4096
 
 
-def read_shard_footer(path: str | Path) -> pq.FileMetaData:
-    """The Parquet footer of one shard file, read once while the file is unchanged."""
-    path = Path(path)
-    stat = path.stat()
-    key = (path, stat.st_size, stat.st_mtime_ns, stat.st_ino)
+def read_shard_footer(path: str | Location) -> pq.FileMetaData:
+    """The Parquet footer of one shard file (or object), read once while it is unchanged."""
+    path = location(path)
+    if isinstance(path, StorePath):
+        info = path.info()
+        if info.type != pafs.FileType.File:
+            raise FileNotFoundError(f"{path}: no such object")
+        key = (path, info.size, info.mtime_ns or 0, 0)
+    else:
+        stat = path.stat()
+        key = (path, stat.st_size, stat.st_mtime_ns, stat.st_ino)
     footer = _FOOTERS.get(key)
     if footer is None:
-        footer = pq.read_metadata(path)
+        footer = read_parquet_footer(path)
         if len(_FOOTERS) >= _FOOTERS_KEPT:
             _FOOTERS.clear()
         _FOOTERS[key] = footer
@@ -174,13 +234,48 @@ def forget_footers() -> None:
     _FOOTERS.clear()
 
 
-def read_shard_footers(files: Sequence[Path]) -> dict[Path, pq.FileMetaData]:
+def read_shard_footers(files: Sequence[str | Location]) -> dict[Location, pq.FileMetaData]:
     """path -> the Parquet footer of each shard file (read_shard_footer): its row groups and its
     key-value metadata (shard_metadata_of), for readers that then open the file with it."""
-    return {Path(path): read_shard_footer(path) for path in files}
+    return {location(path): read_shard_footer(path) for path in files}
 
 
-def shard_metadata_of(footer: pq.FileMetaData, path: str | Path) -> dict[str, Any]:
+def read_parquet_footer(path: Location) -> pq.FileMetaData:
+    """A Parquet file's footer, read now (pq.read_metadata, in an object store too)."""
+    if isinstance(path, StorePath):
+        return pq.read_metadata(path.path, filesystem=path.filesystem)
+    return pq.read_metadata(path)
+
+
+def open_shard(path: Location, metadata: pq.FileMetaData | None = None) -> pq.ParquetFile:
+    """A shard opened for reading row groups, with its footer when the caller has read it. In
+    an object store the column chunks a read asks for are fetched together (pre_buffer), not a
+    request a column."""
+    if isinstance(path, StorePath):
+        return pq.ParquetFile(
+            path.path, metadata=metadata, filesystem=path.filesystem, pre_buffer=True
+        )
+    return pq.ParquetFile(path, metadata=metadata)
+
+
+def read_shard_columns(path: Location, columns: Sequence[str]) -> pa.Table:
+    """Some columns of every row of one shard (pq.read_table, in an object store too)."""
+    if isinstance(path, StorePath):
+        return pq.read_table(path.path, columns=list(columns), filesystem=path.filesystem)
+    return pq.read_table(path, columns=list(columns))
+
+
+def shard_dataset(files: Sequence[Location]) -> ds.Dataset:
+    """A pyarrow dataset of these shard files (of one place: a local folder or one store)."""
+    stored = [f for f in files if isinstance(f, StorePath)]
+    if not stored:
+        return ds.dataset(list(files), format="parquet")
+    if len(stored) != len(files):
+        raise ValueError("shard files of a local folder and an object store in one set")
+    return ds.dataset([f.path for f in stored], format="parquet", filesystem=stored[0].filesystem)
+
+
+def shard_metadata_of(footer: pq.FileMetaData, path: str | Location) -> dict[str, Any]:
     """The JSON metadata (schema version, pipeline version, config and its hash) in a shard's
     footer; ValueError naming the file when it is not a shard of this pipeline."""
     metadata = footer.metadata or {}
@@ -189,9 +284,10 @@ def shard_metadata_of(footer: pq.FileMetaData, path: str | Path) -> dict[str, An
     return json.loads(metadata[METADATA_KEY])
 
 
-def read_shard_metadata(path: str | Path) -> dict[str, Any]:
+def read_shard_metadata(path: str | Location) -> dict[str, Any]:
     """The JSON metadata of one shard file (shard_metadata_of its footer)."""
-    return shard_metadata_of(pq.read_metadata(path), path)
+    path = location(path)
+    return shard_metadata_of(read_parquet_footer(path), path)
 
 
 def load_arrow_conversion() -> None:
@@ -248,8 +344,11 @@ def fsync_directory(path: Path) -> None:
         os.close(fd)
 
 
-def temporary_path(path: Path) -> Path:
-    """The hidden temporary a file is written to before it is renamed to `path`."""
+def temporary_path(path: Location) -> Path:
+    """The hidden temporary a file is written to before it is renamed to `path`; for an object,
+    its local staging file, uploaded under its name."""
+    if isinstance(path, StorePath):
+        return staging_path(path, TEMPORARY_PREFIX)
     return path.with_name(f"{TEMPORARY_PREFIX}{path.name}.tmp-{os.getpid()}")
 
 
@@ -259,13 +358,18 @@ class PendingFile:
     durable=False, or atomic_write_bytes' file): finish_file completes it."""
 
     temporary: Path
-    path: Path
+    path: Location
     size: int  # bytes
 
 
 def finish_file(pending: PendingFile) -> None:
     """fsync a pending file, rename it into place and fsync its folder: how every file under OUT
-    becomes durable; OutputError (and the temporary removed) when the device refuses."""
+    becomes durable; OutputError (and the temporary removed) when the device refuses. An object
+    store's file is uploaded under its name instead (complete once the upload is), and its
+    staging file removed."""
+    if isinstance(pending.path, StorePath):
+        _upload(pending.temporary, pending.path)
+        return
     try:
         fd = os.open(pending.temporary, os.O_RDONLY)  # fsync syncs the file, whoever wrote it
         try:
@@ -283,9 +387,25 @@ def finish_file(pending: PendingFile) -> None:
         raise output_error from None
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
+def _upload(staged: Path, path: StorePath) -> None:
+    """finish_file of an object: the staged file uploaded whole, then removed either way."""
+    try:
+        path.upload(staged)
+    except StoreError as error:
+        raise OutputError(path, error.reason) from None
+    finally:
+        staged.unlink(missing_ok=True)
+
+
+def atomic_write_bytes(path: Location, data: bytes) -> None:
     """Write `data` to `path` through a hidden temporary and finish_file; OutputError (and no
-    temporary left) when OUT cannot take it."""
+    temporary left) when OUT cannot take it. An object is put whole in one upload."""
+    if isinstance(path, StorePath):
+        try:
+            path.write_bytes(data)
+        except StoreError as error:
+            raise OutputError(path, error.reason) from None
+        return
     tmp = temporary_path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -367,7 +487,7 @@ class ShardWriter:
     the block, or with durable=False left as `pending` (the module docstring) for a later one.
     """
 
-    def __init__(self, path: Path, config: PipelineConfig, durable: bool = True) -> None:
+    def __init__(self, path: Location, config: PipelineConfig, durable: bool = True) -> None:
         self.path = path
         self.rows_written = 0
         self.durable = durable
@@ -386,7 +506,7 @@ class ShardWriter:
                            if name not in UNCOMPRESSED_COLUMNS]  # fmt: skip
         encodings = {path: "DELTA_BINARY_PACKED" for name in DELTA_COLUMNS for path in leaves[name]}
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
+            self._tmp.parent.mkdir(parents=True, exist_ok=True)  # the shard's folder, or staging
             self._file = _MeasuringFile(self._tmp)
         except OSError as error:
             output_error = _as_output_error(path, error)
@@ -460,7 +580,7 @@ class ShardWriter:
             if self.pending is None:
                 self._tmp.unlink(missing_ok=True)
         if exc_type is None and self._file.full:
-            raise OutputError(self.path, _full_disk_problem(self.path.parent, self._file.size))
+            raise OutputError(self.path, _full_disk_problem(self._tmp.parent, self._file.size))
         if self.durable and self.pending is not None:
             pending, self.pending = self.pending, None
             finish_file(pending)
@@ -471,9 +591,9 @@ class ShardWriter:
             self._writer.close()
 
 
-def write_shard(path: Path, rows: Sequence[dict[str, Any]], config: PipelineConfig) -> int:
+def write_shard(path: Location, rows: Sequence[dict[str, Any]], config: PipelineConfig) -> int:
     """Write frame rows to the shard file `path` atomically; returns its size in bytes."""
     with ShardWriter(path, config) as writer:
         for row in rows:
             writer.add(row)
-    return path.stat().st_size
+    return writer.size
