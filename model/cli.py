@@ -15,6 +15,7 @@ from collections.abc import Sequence
 from model.flags import EXIT_BAD_INPUT, NoShardsError
 from model.network.device import DeviceError
 from pipeline.io.shard_set import ShardSetError
+from pipeline.io.store import StoreError
 
 #: command -> (module, one line of help), in the order of the flow.
 COMMANDS = {
@@ -47,6 +48,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)
-    except (NoShardsError, ShardSetError, DeviceError) as error:  # one line, never a traceback
+    # One line, never a traceback (StoreError: a URI pyarrow.fs cannot open, a store that fails).
+    except (NoShardsError, ShardSetError, DeviceError, StoreError) as error:
         print(f"error: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -4,10 +4,10 @@ they name (a missing split is one clear error, not an empty run)."""
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 from model.config import AUTO_DEVICE, DEVICE_HELP, check_device_setting
 from pipeline.io.shard_set import shard_files
+from pipeline.io.store import Location, location
 
 #: Exit status of a command given no usable input: no shards, a bad file (as `python -m pipeline`).
 EXIT_BAD_INPUT = 2
@@ -37,7 +37,10 @@ def _device_setting(text: str) -> str:
 
 def add_shards_flag(parser: argparse.ArgumentParser, help: str | None = None) -> None:
     parser.add_argument(
-        "--shards", required=True, help=help or "shard folder of a pipeline run, e.g. OUT/shards"
+        "--shards",
+        required=True,
+        help=help
+        or "shard folder (or URI, s3://bucket/prefix/shards) of a pipeline run, e.g. OUT/shards",
     )
 
 
@@ -47,10 +50,12 @@ def add_split_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", default=DEFAULT_SPLIT, help="split folder under --shards")
 
 
-def split_shard_files(args: argparse.Namespace) -> list[Path]:
-    """The shard files of args.split under args.shards, checked (pipeline.io.shard_set:
-    ShardSetError naming a damaged shard); NoShardsError naming the folder if none."""
-    files = shard_files(args.shards, [args.split])
+def split_shard_files(args: argparse.Namespace) -> list[Location]:
+    """The shard files of args.split under args.shards (a folder or a URI), checked
+    (pipeline.io.shard_set: ShardSetError naming a damaged shard); NoShardsError naming the
+    folder if none."""
+    shards = location(args.shards)
+    files = shard_files(shards, [args.split])
     if not files:
-        raise NoShardsError(f"no shards in {Path(args.shards) / args.split}")
+        raise NoShardsError(f"no shards in {shards / args.split}")
     return files

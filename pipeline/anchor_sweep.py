@@ -29,7 +29,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow.dataset as ds
 from threadpoolctl import threadpool_limits
 
 from pipeline.config import (
@@ -48,6 +47,8 @@ from pipeline.io.frame import Frame
 from pipeline.io.kitti import discover_frames, read_frame
 from pipeline.io.rows import calibration_from_row, labels_from_objects
 from pipeline.io.shard_set import shard_files
+from pipeline.io.shards import shard_dataset
+from pipeline.io.store import Location
 from pipeline.stats import DEPTH_BIN_NAMES, depth_bin
 from stages import rpn_targets, uvd_boxes
 
@@ -127,7 +128,7 @@ def frames_from_dataset(root: Path) -> list[Frame]:
     return [read_frame(ref, allow_missing_right=True) for ref in discover_frames(root)]
 
 
-def frames_from_shards(shards: Path) -> list[Frame]:
+def frames_from_shards(shards: Location) -> list[Frame]:
     """The calibration, image size and labels of every shard row under `shards` as frames (no
     images, no LiDAR: the anchor stages need neither)."""
     files = shard_files(shards)
@@ -136,7 +137,7 @@ def frames_from_shards(shards: Path) -> list[Frame]:
     columns = ["frame_id", "split", "source", "width", "height", "objects", "P0", "P1", "P2", "P3",
                "R0_rect", "Tr_velo_to_cam", "Tr_imu_to_velo"]  # fmt: skip
     frames = []
-    for batch in ds.dataset(files, format="parquet").to_batches(columns=columns):
+    for batch in shard_dataset(files).to_batches(columns=columns):
         for row in batch.to_pylist():
             frames.append(
                 Frame(frame_id=row["frame_id"], split=row["split"], source=row["source"],

@@ -1,6 +1,9 @@
 """The command line: `python -m pipeline {run,synth,stats,inspect,report,anchors} ...` (--help of
 each).
 
+OUT and --shards may name an object store by URI (s3://bucket/prefix; pipeline.io.store); the
+input frames, and the synthetic set generated without --data, stay on local disk.
+
 `run` exits with one of the EXIT_* statuses below, listed for users in EXIT_STATUSES (shown by
 `run --help`): a stage's bug (4) is never mistaken for bad data (3) or a full disk (5).
 """
@@ -30,6 +33,7 @@ from pipeline.io.kitti import discover_frames
 from pipeline.io.manifest import ERRORS_NAME, QUARANTINE_NAME, RunLockError
 from pipeline.io.refs import KITTI_OBJECT
 from pipeline.io.shard_set import ShardSetError
+from pipeline.io.store import Location, StoreError, StorePath, local_work_dir, location
 from pipeline.report.settings import ReportConfig
 from pipeline.runner import SHARDS_FOLDER
 from pipeline.sources import add_source_arguments, record_selection, source_frames, source_report
@@ -84,14 +88,20 @@ def _generate(root: Path, frames: int, seed: int, scale: float = 1.0) -> None:
     log.info("synthetic KITTI: %s", summary)
 
 
+def local_folder(out: Location) -> Path:
+    """Where a run keeps what must be on local disk (the synthetic set it generates without
+    --data): OUT itself, or for an object store a folder of this machine (local_work_dir)."""
+    return local_work_dir(out) if isinstance(out, StorePath) else out
+
+
 def command_run(args: argparse.Namespace) -> int:
-    out = Path(args.out)
+    out = location(args.out)
     selection = None
     if args.source != KITTI_OBJECT:
-        chosen = source_frames(args, out)
+        chosen = source_frames(args, local_folder(out))
         data, refs, selection = chosen.data, chosen.refs, chosen.selection
     elif args.data is None:
-        data = out / SYNTHETIC_FOLDER
+        data = local_folder(out) / SYNTHETIC_FOLDER
         print(f"no DATA given: using {args.synthetic_frames} synthetic KITTI frames in {data}")
         _generate(data, args.synthetic_frames, args.seed, args.synthetic_scale)
     else:
@@ -132,7 +142,7 @@ def command_verify(args: argparse.Namespace) -> int:
     """Every shard's content digest against the manifest's: one line a bad shard, exit 2."""
     from pipeline.io.shard_set import verify_shards
 
-    shards = Path(args.out) / SHARDS_FOLDER
+    shards = location(args.out) / SHARDS_FOLDER
     start = time.perf_counter()
     with tqdm(unit="B", unit_scale=True, disable=not sys.stderr.isatty(), desc="verify") as bar:
         report = verify_shards(shards, on_shard=bar.update)
@@ -158,8 +168,14 @@ def command_synth(args: argparse.Namespace) -> int:
 def command_stats(args: argparse.Namespace) -> int:
     from pipeline.stats import format_table, write_stats
 
-    out = Path(args.out) if args.out else Path(args.shards).parent / "stats"
-    stats, written = write_stats(Path(args.shards), out)
+    shards = location(args.shards)
+    if args.out:
+        out = Path(args.out)
+    elif isinstance(shards, StorePath):
+        raise ValueError(f"--shards {shards} is in an object store: give --out, a local folder")
+    else:
+        out = shards.parent / "stats"
+    stats, written = write_stats(shards, out)
     print(format_table(stats))
     print("\nwrote " + ", ".join(str(p) for p in written))
     return 0
@@ -169,7 +185,11 @@ def command_inspect(args: argparse.Namespace) -> int:
     from pipeline.inspect import write_inspection
 
     written = write_inspection(
-        Path(args.shards), args.frame, Path(args.out), split=args.split, object_index=args.object
+        location(args.shards),
+        args.frame,
+        Path(args.out),
+        split=args.split,
+        object_index=args.object,
     )
     print("wrote " + ", ".join(str(p) for p in written))
     return 0
@@ -180,6 +200,10 @@ def command_report(args: argparse.Namespace) -> int:
     from pipeline.report.site import write_report
 
     settings = ReportConfig(frames_per_page=args.frames_per_page, detail_frames=args.detail_frames)
+    if isinstance(location(args.out), StorePath):
+        raise ValueError(
+            f"{args.out}: the report reads and writes a local OUT, not an object store"
+        )
     index = write_report(Path(args.out), settings, [Path(p) for p in args.eval or ()])
     print(f"wrote {index}: open it in a browser (file://{index.resolve()})")
     return 0
@@ -196,7 +220,7 @@ def command_anchors(args: argparse.Namespace) -> int:
     )
 
     if args.shards:
-        frames = frames_from_shards(Path(args.shards))
+        frames = frames_from_shards(location(args.shards))
     else:
         data = Path(args.data or args.synthetic_dir)
         if args.data is None:
@@ -217,7 +241,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     run = commands.add_parser("run", help="run every stage and write shards", epilog=EXIT_STATUSES)
     run.add_argument("--data", help="KITTI object dataset root (default: generate a synthetic one)")
-    run.add_argument("--out", required=True, help="output folder; shards go to OUT/shards")
+    run.add_argument(
+        "--out",
+        required=True,
+        help="output folder, or an object store's URI (s3://bucket/prefix); shards go to "
+        "OUT/shards",
+    )
     run.add_argument(
         "--split",
         action="append",
@@ -281,7 +310,7 @@ def build_parser() -> argparse.ArgumentParser:
     verify = commands.add_parser(
         "verify", help="check every shard's bytes against the manifest's digests"
     )
-    verify.add_argument("out", help="output folder of a run (its shards are OUT/shards)")
+    verify.add_argument("out", help="output folder or URI of a run (its shards are OUT/shards)")
     verify.set_defaults(handler=command_verify)
 
     synth = commands.add_parser("synth", help="generate a synthetic KITTI dataset")
@@ -292,7 +321,9 @@ def build_parser() -> argparse.ArgumentParser:
     synth.set_defaults(handler=command_synth)
 
     stats = commands.add_parser("stats", help="anchor coverage statistics, from shards only")
-    stats.add_argument("--shards", required=True, help="folder of shard files (OUT/shards)")
+    stats.add_argument(
+        "--shards", required=True, help="folder (or URI) of shard files (OUT/shards)"
+    )
     stats.add_argument("--out", help="where stats.json and plots go (default: OUT/stats)")
     stats.set_defaults(handler=command_stats)
 
@@ -350,7 +381,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     try:
         return args.handler(args)
-    except (InputError, RunLockError, ShardSetError, ValueError) as error:
+    except (InputError, RunLockError, ShardSetError, StoreError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except OutputFolderError as error:

@@ -22,6 +22,8 @@ from pipeline.io.labels import DONT_CARE
 from pipeline.io.png import decode_disparity_png, decode_png
 from pipeline.io.rows import calibration_from_row
 from pipeline.io.shard_set import shard_files
+from pipeline.io.shards import shard_dataset
+from pipeline.io.store import Location
 from schemas.occupancy import unpack_occupancy
 
 IN_VOLUME_BGR = (60, 220, 60)
@@ -30,9 +32,9 @@ DONT_CARE_BGR = (160, 160, 160)
 POINT_RADIUS_PX = 1
 
 
-def load_row(shards: Path, frame_id: str, split: str | None = None) -> dict[str, Any]:
+def load_row(shards: Location, frame_id: str, split: str | None = None) -> dict[str, Any]:
     """The shard row of one frame; ValueError when it is not there or is ambiguous."""
-    dataset = ds.dataset(shard_files(shards), format="parquet")
+    dataset = shard_dataset(shard_files(shards))
     condition = ds.field("frame_id") == frame_id
     if split is not None:
         condition &= ds.field("split") == split
@@ -149,7 +151,7 @@ def densest_object(row: dict[str, Any]) -> int | None:
 
 
 def write_inspection(
-    shards: Path,
+    shards: Location,
     frame_id: str,
     out_dir: Path,
     split: str | None = None,

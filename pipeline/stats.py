@@ -15,11 +15,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow.dataset as ds
 
 from pipeline.io.labels import DONT_CARE
 from pipeline.io.shard_set import shard_files
-from pipeline.io.shards import read_shard_metadata
+from pipeline.io.shards import read_shard_metadata, shard_dataset
+from pipeline.io.store import Location
 from schemas.occupancy import unpack_occupancy
 
 DEPTH_BINS_M = (0.0, 10.0, 20.0, 30.0, 40.0, 50.0, float("inf"))
@@ -64,13 +64,13 @@ class _Collected:
     negatives: list[int] = field(default_factory=list)
 
 
-def _collect(shards: Path) -> tuple[_Collected, dict[str, Any]]:
+def _collect(shards: Location) -> tuple[_Collected, dict[str, Any]]:
     files = shard_files(shards)
     if not files:
         raise ValueError(f"no shard files under {shards}")
     metadata = read_shard_metadata(files[0])
     resolution = metadata["config"]["occupancy"]["resolution"]
-    dataset = ds.dataset(files, format="parquet")
+    dataset = shard_dataset(files)
     collected = _Collected()
     for batch in dataset.to_batches(columns=list(STATS_COLUMNS), batch_size=64):
         for row in batch.to_pylist():
@@ -129,7 +129,7 @@ def _grouped(records: list[_ObjectRecord], key) -> dict[str, list[_ObjectRecord]
     return groups
 
 
-def compute_stats(shards: Path) -> dict[str, Any]:
+def compute_stats(shards: Location) -> dict[str, Any]:
     """The statistics of every shard under `shards`, as a JSON-ready dict."""
     collected, metadata = _collect(shards)
     anchor_types = sorted({t["object_type"] for t in metadata["config"]["anchors"]["templates"]})
@@ -290,7 +290,7 @@ def write_plots(stats: dict[str, Any], out_dir: Path) -> list[Path]:
     return written
 
 
-def write_stats(shards: Path, out_dir: Path) -> tuple[dict[str, Any], list[Path]]:
+def write_stats(shards: Location, out_dir: Path) -> tuple[dict[str, Any], list[Path]]:
     """Compute, write OUT/stats.json and the plots; returns the stats and the files written."""
     stats = compute_stats(shards)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator, Mapping, Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -40,16 +39,17 @@ from model.data.rows import FrameRow, read_row_group
 from model.data.samples import PAD_MULTIPLE, SHUFFLE_STREAM, draw_crop_offset, make_sample
 from pipeline.config import PipelineConfig
 from pipeline.io.shards import read_shard_footers, read_shard_metadata, shard_metadata_of
+from pipeline.io.store import Location, location
 from schemas.frames import SCHEMA_VERSION
 
 
-def read_pipeline_config(path: Path) -> PipelineConfig:
+def read_pipeline_config(path: Location) -> PipelineConfig:
     """The pipeline configuration recorded in a shard's metadata; ValueError naming the file
     when it is unreadable."""
     return pipeline_config_of(read_shard_metadata(path), path)
 
 
-def pipeline_config_of(meta: dict, path: Path) -> PipelineConfig:
+def pipeline_config_of(meta: dict, path: Location) -> PipelineConfig:
     """The pipeline configuration in a shard's parsed metadata; ValueError naming the file."""
     try:
         return PipelineConfig.from_dict(meta["config"])
@@ -57,7 +57,9 @@ def pipeline_config_of(meta: dict, path: Path) -> PipelineConfig:
         raise ValueError(f"{path}: unreadable pipeline configuration ({error})") from error
 
 
-def check_shards(footers: Mapping[Path, pq.FileMetaData], config: TrainConfig) -> PipelineConfig:
+def check_shards(
+    footers: Mapping[Location, pq.FileMetaData], config: TrainConfig
+) -> PipelineConfig:
     """The pipeline configuration shared by the shards (path -> footer, read_shard_footers);
     ValueError naming the file that has another schema version, another configuration, or a grid
     unlike TrainConfig.network's."""
@@ -96,7 +98,7 @@ class ShardDataset(IterableDataset):
 
     def __init__(
         self,
-        shard_files: Sequence[Path],
+        shard_files: Sequence[str | Location],
         config: TrainConfig,
         *,
         rank: int = 0,
@@ -104,7 +106,7 @@ class ShardDataset(IterableDataset):
         train: bool = True,
         crop: bool | None = None,
     ) -> None:
-        files = sorted(Path(f) for f in shard_files)
+        files = sorted(location(f) for f in shard_files)  # local files or objects of a store
         if len(set(files)) != len(files):
             raise ValueError("a shard file is listed twice")
         if not 0 <= rank < world_size:
@@ -166,7 +168,7 @@ class ShardDataset(IterableDataset):
         start = self.rank * self.samples_per_rank
         return self.epoch_samples(epoch)[start : start + self.samples_per_rank]
 
-    def units_per_rank(self, epoch: int) -> list[tuple[Path, int]]:
+    def units_per_rank(self, epoch: int) -> list[tuple[Location, int]]:
         """The (shard file, row group) units this rank reads in an epoch, in order of first use."""
         units = dict.fromkeys((int(f), int(g)) for f, g, _ in self.rank_samples(epoch))
         return [(self.shard_files[f], g) for f, g in units]

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -30,6 +29,8 @@ from pipeline.io.labels import ObjectLabels
 from pipeline.io.refs import SCENEFLOW, VKITTI2
 from pipeline.io.rows import calibration_from_row, labels_from_objects
 from pipeline.io.shard_set import row_group_error
+from pipeline.io.shards import open_shard
+from pipeline.io.store import Location
 
 #: Columns read, and the object fields and list columns with the width of their vector items.
 _PLAIN_COLUMNS = ("frame_id", "width", "height", "left_png", "right_png", "disparity_png")
@@ -120,11 +121,14 @@ def uses_dense_truth(dataset: str, num_lidar_pixels: int, has_dense: bool, targe
     return target == "dense"
 
 
-def read_row_group(path: Path, row_group: int, disparity_target: str = "auto") -> list[FrameRow]:
-    """One row group of a shard -> its rows, in stored order; the dense ground truth is read
-    for the rows whose target (uses_dense_truth with disparity_target) it is."""
+def read_row_group(
+    path: Location, row_group: int, disparity_target: str = "auto"
+) -> list[FrameRow]:
+    """One row group of a shard (a local file or an object of a store) -> its rows, in stored
+    order; the dense ground truth is read for the rows whose target (uses_dense_truth with
+    disparity_target) it is."""
     with row_group_error(path, row_group):  # a damaged one named with its shard
-        parquet = pq.ParquetFile(path)
+        parquet = open_shard(path)
         table = parquet.read_row_group(row_group, columns=list(_COLUMNS))
 
     def dense() -> list[bytes | None]:
@@ -157,13 +161,13 @@ def read_row_group_with_truth(
 
 
 def read_frames(
-    footers: Mapping[Path, pq.FileMetaData],
+    footers: Mapping[Location, pq.FileMetaData],
 ) -> Iterator[tuple[FrameRow, FrameTruth]]:
     """(FrameRow, FrameTruth) of every frame of the shards (path -> footer, as
     pipeline.io.shards.read_shard_footers gives them), in their order: no footer read again, each
     row group read once (disparity_target "auto")."""
     for path, footer in footers.items():
-        parquet = pq.ParquetFile(path, metadata=footer)
+        parquet = open_shard(path, footer)
         for group in range(footer.num_row_groups):
             with row_group_error(path, group):  # a damaged one named with its shard
                 frames = read_row_group_with_truth(parquet, group)

@@ -52,6 +52,7 @@ from pipeline.io.labels import read_labels
 from pipeline.io.png import decode_disparity_png
 from pipeline.io.refs import VKITTI2
 from pipeline.io.shard_set import shard_files
+from pipeline.io.store import Location, location
 
 REPORT_NAME = "report.md"
 METRICS_NAME = "metrics.json"
@@ -282,7 +283,7 @@ def write_report(out_dir: Path, title: str, rows: dict[str, dict[str, Any]],
     return path
 
 
-def evaluate_checkpoint(checkpoint: Path, shards: Path, out_dir: Path, split: str = "val",
+def evaluate_checkpoint(checkpoint: Path, shards: Location, out_dir: Path, split: str = "val",
                         overrides: Sequence[str] = (),
                         device: torch.device = CPU) -> dict[str, Any]:  # fmt: skip
     """Predict a split with a checkpoint into out_dir (the network on device) and score it."""
@@ -327,7 +328,7 @@ def run(args: argparse.Namespace) -> int:
     from model.evaluation.page import write_model_page
 
     out_dir = Path(args.out)
-    scores = evaluate_checkpoint(Path(args.ckpt), Path(args.shards), out_dir, args.split,
+    scores = evaluate_checkpoint(Path(args.ckpt), location(args.shards), out_dir, args.split,
                                  args.overrides, resolve_device(args.device))  # fmt: skip
     figures = [Path(p) for p in scores["figures"]]
     path = write_report(out_dir, f"Evaluation of {args.ckpt}", {"this model": scores},

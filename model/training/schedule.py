@@ -37,6 +37,7 @@ from model.training import train
 from model.training.checkpoint import CHECKPOINT_NAME
 from model.training.train import SUMMARY_NAME
 from model.training.validate import BAND_EPE, WHOLE_EPE
+from pipeline.io.store import Location, location
 
 #: The shard set a stage reads when it names none (a plain `--shards DIR`).
 DEFAULT_SHARDS = "default"
@@ -121,28 +122,28 @@ def stage_folder(out: Path, index: int, stage: Stage) -> Path:
     return out / f"{index + 1}-{stage.name}"
 
 
-def shard_sets(shards: Path | Mapping[str, Path]) -> dict[str, Path]:
-    """A folder (the default set) or a mapping of set name -> folder, as a mapping."""
+def shard_sets(shards: Location | Mapping[str, Location]) -> dict[str, Location]:
+    """A folder or URI (the default set) or a mapping of set name -> folder, as a mapping."""
     if isinstance(shards, Mapping):
-        return {name: Path(folder) for name, folder in shards.items()}
-    return {DEFAULT_SHARDS: Path(shards)}
+        return {name: location(folder) for name, folder in shards.items()}
+    return {DEFAULT_SHARDS: location(shards)}
 
 
-def parse_shard_sets(values: Sequence[str]) -> dict[str, Path]:
+def parse_shard_sets(values: Sequence[str]) -> dict[str, Location]:
     """`--shards` values, each NAME=DIR or DIR (the default set) -> {name: folder}; ValueError
     for a set given twice."""
-    sets: dict[str, Path] = {}
+    sets: dict[str, Location] = {}
     for value in values:
         match = _NAMED_SHARDS.match(value)
         name, path = (match["name"], match["path"]) if match else (DEFAULT_SHARDS, value)
         if name in sets:
             raise ValueError(f"shard set {name!r} is given twice ({sets[name]} and {path})")
-        sets[name] = Path(path)
+        sets[name] = location(path)
     return sets
 
 
 def run_stage(
-    shards: Path, folder: Path, preset: str, settings: Sequence[str], init: Path | None = None,
+    shards: Location, folder: Path, preset: str, settings: Sequence[str], init: Path | None = None,
     config_file: Path | None = None, max_steps: int | None = None,
 ) -> Path:  # fmt: skip
     """One training run (`model.training.train`) into folder, from init's weights when given;
@@ -162,7 +163,7 @@ def run_stage(
 
 def run_schedule(
     schedule: Sequence[Stage],
-    shards: Path | Mapping[str, Path],
+    shards: Location | Mapping[str, Location],
     out: Path,
     preset: str,
     overrides: Sequence[str] = (),

@@ -56,6 +56,7 @@ from model.training.precision import resolve_precision
 from model.training.validate import BAND_EPE, WHOLE_EPE, held_out_errors
 from pipeline.io.shard_set import shard_files
 from pipeline.io.shards import read_shard_footers
+from pipeline.io.store import Location, location
 
 log = logging.getLogger("model.training.train")
 METRICS_NAME = "metrics.jsonl"
@@ -115,7 +116,7 @@ class Trainer:
     def __init__(
         self,
         config: TrainConfig,
-        shards: Path,
+        shards: Location,
         out_dir: Path,
         place: Distributed,
         device: torch.device | None = None,
@@ -308,7 +309,7 @@ def run(args: argparse.Namespace) -> int:
     place = init_distributed(config.device)
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    trainer = Trainer(config, Path(args.shards), out_dir, place)
+    trainer = Trainer(config, location(args.shards), out_dir, place)
     config = trainer.config  # the network follows the shards' grid and anchors
     if args.resume and args.init:
         raise SystemExit("--resume continues a run; --init starts a new one: give one of them")

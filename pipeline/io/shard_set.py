@@ -17,6 +17,10 @@ the shards' bytes: a full digest check of every byte is `python -m pipeline veri
 
 A row group that turns out unreadable in the middle of reading (bytes altered after the check)
 is named with its shard by row_group_error.
+
+`shards` may be a URI (s3://bucket/prefix/shards, pipeline.io.store): the same checks, with the
+sizes of every shard from one listing of the prefix; a store that fails (no such bucket, access
+denied, unreachable) is a ShardSetError too, naming the object.
 """
 
 from __future__ import annotations
@@ -25,14 +29,19 @@ import json
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline.io.digests import file_digest
 from pipeline.io.manifest import MANIFEST_NAME, MANIFEST_VERSION, SUCCESS_NAME, ShardEntry
-from pipeline.io.shards import list_shards, read_shard_footer, shard_metadata_of
+from pipeline.io.shards import (
+    read_parquet_footer,
+    read_shard_footer,
+    shard_metadata_of,
+    shard_sizes,
+)
+from pipeline.io.store import Location, StoreError, location
 from schemas.frames import SCHEMA_VERSION
 
 #: How every damage below is repaired: a rerun with the same options rebuilds what is wrong.
@@ -72,13 +81,13 @@ def _own_line(message: str) -> str:
 class ShardSet:
     """A checked shard set: its files (sorted) with their footers and manifest entries."""
 
-    root: Path  # OUT/shards
-    footers: dict[Path, pq.FileMetaData]  # path -> its Parquet footer, in sorted path order
-    entries: dict[Path, ShardEntry]  # path -> its manifest entry
+    root: Location  # OUT/shards, a folder or an object store's prefix
+    footers: dict[Location, pq.FileMetaData]  # path -> its Parquet footer, in sorted path order
+    entries: dict[Location, ShardEntry]  # path -> its manifest entry
     config_hash: str
 
     @property
-    def files(self) -> list[Path]:
+    def files(self) -> list[Location]:
         return list(self.footers)
 
 
@@ -87,11 +96,11 @@ def _one_line(error: BaseException) -> str:
     return " ".join(str(error).split())
 
 
-def _fail(path: Path | str, problem: str) -> ShardSetError:
+def _fail(path: Location | str, problem: str) -> ShardSetError:
     return ShardSetError(f"{path}: {problem}; {REPAIR}")
 
 
-def _manifest_entries(root: Path) -> dict[str, ShardEntry]:
+def _manifest_entries(root: Location) -> dict[str, ShardEntry]:
     """The compacted manifest's entries by relative path; ShardSetError when it is missing,
     unreadable or of another version."""
     path = root / MANIFEST_NAME
@@ -110,7 +119,7 @@ def _manifest_entries(root: Path) -> dict[str, ShardEntry]:
         raise _fail(path, f"an entry without {error}") from None
 
 
-def _listed(root: Path, splits: Sequence[str] | None) -> dict[Path, ShardEntry]:
+def _listed(root: Location, splits: Sequence[str] | None) -> dict[Location, ShardEntry]:
     """The manifest's entries of the splits (all when None) by absolute path, after the
     _SUCCESS and manifest checks."""
     if not root.is_dir():
@@ -129,25 +138,32 @@ def _listed(root: Path, splits: Sequence[str] | None) -> dict[Path, ShardEntry]:
 
 
 def open_shard_set(
-    shards: str | Path,
+    shards: str | Location,
     splits: Sequence[str] | None = None,
     schema_version: int = SCHEMA_VERSION,
 ) -> ShardSet:
-    """The checked shard set of the named splits under shards (OUT/shards), every split when
-    None (the module docstring lists the checks); ShardSetError at the first thing wrong. A split
-    with no shard gives no files (the caller says whether that is an error)."""
-    root = Path(shards)
+    """The checked shard set of the named splits under shards (OUT/shards, a folder or a URI),
+    every split when None (the module docstring lists the checks); ShardSetError at the first
+    thing wrong. A split with no shard gives no files (the caller says whether that is an
+    error)."""
+    try:
+        return _open_shard_set(location(shards), splits, schema_version)
+    except StoreError as error:
+        raise ShardSetError(str(error)) from None
+
+
+def _open_shard_set(root: Location, splits: Sequence[str] | None, schema_version: int) -> ShardSet:
     listed = _listed(root, splits)
-    on_disk = list_shards(root, splits)
+    on_disk = shard_sizes(root, splits)
     for path in on_disk:
         if path not in listed:
             raise _fail(path, f"not listed in {MANIFEST_NAME} (left from another run or copied in)")
-    footers: dict[Path, pq.FileMetaData] = {}
-    first: tuple[Path, str] | None = None
+    footers: dict[Location, pq.FileMetaData] = {}
+    first: tuple[Location, str] | None = None
     for path, entry in listed.items():
-        if not path.is_file():
+        size = on_disk.get(path)
+        if size is None:
             raise _fail(path, f"missing ({MANIFEST_NAME} lists it)")
-        size = path.stat().st_size
         if size != entry.bytes:
             raise _fail(path, _size_problem(path, size, entry))
         if first is None:
@@ -158,11 +174,11 @@ def open_shard_set(
     return ShardSet(root, footers, listed, first[1] if first else "")
 
 
-def _size_problem(path: Path, size: int, entry: ShardEntry) -> str:
+def _size_problem(path: Location, size: int, entry: ShardEntry) -> str:
     """What a shard of another size than listed is: another configuration's, when its footer
     reads and says so; otherwise truncated or altered."""
     try:
-        other = shard_metadata_of(pq.read_metadata(path), path).get("config_hash")
+        other = shard_metadata_of(read_parquet_footer(path), path).get("config_hash")
     except (*PARQUET_ERRORS, ValueError):
         other = entry.config_hash  # no footer to go by: the size is all there is
     if other != entry.config_hash:
@@ -170,7 +186,7 @@ def _size_problem(path: Path, size: int, entry: ShardEntry) -> str:
     return f"{size} bytes, {MANIFEST_NAME} lists {entry.bytes} (truncated or altered)"
 
 
-def _checked_footer(path: Path, entry: ShardEntry, schema_version: int) -> pq.FileMetaData:
+def _checked_footer(path: Location, entry: ShardEntry, schema_version: int) -> pq.FileMetaData:
     """The shard's footer, its schema version and configuration hash checked against the
     reader's and the manifest's."""
     try:
@@ -187,13 +203,13 @@ def _checked_footer(path: Path, entry: ShardEntry, schema_version: int) -> pq.Fi
     return footer
 
 
-def shard_files(shards: str | Path, splits: Sequence[str] | None = None) -> list[Path]:
+def shard_files(shards: str | Location, splits: Sequence[str] | None = None) -> list[Location]:
     """The files of open_shard_set(shards, splits), checked."""
     return open_shard_set(shards, splits).files
 
 
 @contextmanager
-def row_group_error(path: Path, row_group: int) -> Iterator[None]:
+def row_group_error(path: Location, row_group: int) -> Iterator[None]:
     """Inside the block, a damaged row group's pyarrow error becomes a ShardSetError naming the
     shard and the row group."""
     try:
@@ -215,15 +231,19 @@ class VerifyReport:
 
 
 def verify_shards(
-    shards: str | Path, on_shard: Callable[[int], None] | None = None, chunk: int = VERIFY_CHUNK
+    shards: str | Location, on_shard: Callable[[int], None] | None = None, chunk: int = VERIFY_CHUNK
 ) -> VerifyReport:
     """open_shard_set of every split, then every listed shard's content digest against the
     manifest's, reading each file in `chunk`-byte reads; on_shard(bytes) after each. A set that
-    fails open_shard_set raises ShardSetError; digest mismatches are all listed."""
+    fails open_shard_set raises ShardSetError, and so does a store that fails a read; digest
+    mismatches are all listed."""
     shard_set = open_shard_set(shards)
     problems, total = [], 0
     for path, entry in shard_set.entries.items():
-        digest = file_digest(path, chunk)
+        try:
+            digest = file_digest(path, chunk)
+        except StoreError as error:
+            raise ShardSetError(str(error)) from None
         if digest != entry.xxh3_128:
             problems.append(
                 f"{path}: content digest {digest}, {MANIFEST_NAME} lists {entry.xxh3_128} "
