@@ -107,3 +107,19 @@ def small_synthetic_shards(tmp_path_factory) -> Path:
     """Shards (OUT/shards) of a small half-scale synthetic set (seed 0), one frame a shard."""
     return synthetic_shards_of(tmp_path_factory, "small_synthetic", SMALL_FRAMES, 0, SMALL_SCALE,
                                SMALL_MAX_DISPARITY, 1)  # fmt: skip
+
+
+@pytest.fixture(scope="session")
+def s3_server():
+    """A real S3-compatible server (moto's server mode) on 127.0.0.1 for the session, with the
+    AWS variables that reach it set in this process (tests/s3_server.py); stopped at the end."""
+    from tests.s3_server import start_s3_server, stop_s3_server
+
+    server = start_s3_server()
+    with pytest.MonkeyPatch.context() as env:
+        for name, value in server.env.items():
+            env.setenv(name, value)
+        try:
+            yield server
+        finally:
+            stop_s3_server(server)

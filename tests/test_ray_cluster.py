@@ -7,7 +7,10 @@ pipeline run --executor ray --ray-address ...` as a subprocess, the way a user r
 - with the worker node's raylet killed (SIGKILL) while a shard task runs on that node, the run
   still finishes with every shard, byte-identical (the lost task is run again on the head);
 - Ray's own output (its INFO lines, the dead raylet's "[state-dump]" tail) stays out of the
-  terminal, and shows with -v.
+  terminal, and shows with -v;
+- with OUT a bucket of the test's S3 server (tests/s3_server.py; its AWS variables in the
+  nodes' environment), each worker uploads its own shards: the objects are the bytes of the
+  local one-worker run, as on nodes that share no filesystem.
 
 The cluster is stopped by killing the process groups of the two `ray start` commands (every Ray
 daemon and worker of this cluster, nothing else: `ray stop` would kill every Ray process on the
@@ -32,8 +35,10 @@ from pathlib import Path
 
 import pytest
 
+from pipeline.io.store import Location, location
 from pipeline.synthetic import generate_synthetic_kitti
 from tests.conftest import PROJECT_ROOT
+from tests.s3_server import store_objects
 
 RAY = Path(sys.executable).with_name("ray")
 #: Synthetic frames generated (a quarter of KITTI's resolution, to keep generation short) and the
@@ -145,7 +150,9 @@ def _node_options() -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def cluster() -> Iterator[Cluster]:
+def cluster(s3_server) -> Iterator[Cluster]:
+    """The two nodes, started with this process's environment: the S3 server's AWS variables
+    (s3_server) among them, as a cluster's nodes have their store's."""
     if not RAY.is_file():
         pytest.skip(f"no ray command beside {sys.executable}")
     # Short paths: Ray's socket paths under its temp dir must stay within the 107-byte limit.
@@ -189,7 +196,7 @@ def dataset(tmp_path_factory) -> Path:
     return root
 
 
-def _run(data: Path, out: Path, env: dict[str, str], *args: str, verbose: bool = False):
+def _run(data: Path, out: Location, env: dict[str, str], *args: str, verbose: bool = False):
     """`python -m pipeline [-v] run --data DATA --out OUT --frames-per-shard 1 ARGS`, started."""
     command = [sys.executable, "-m", "pipeline", *(["-v"] if verbose else []), "run"]
     command += ["--data", str(data), "--out", str(out), "--frames-per-shard", "1", *args]
@@ -266,3 +273,13 @@ def test_worker_raylet_killed_mid_run_loses_no_shard_and_keeps_the_terminal_clea
     for marker in RAY_MARKERS:
         assert marker not in stdout + stderr, (marker, stdout, stderr)
     assert stderr == ""
+
+
+def test_cluster_run_writes_its_shards_to_a_bucket(
+    dataset: Path, cluster: Cluster, one_worker: dict[str, bytes], s3_server
+) -> None:
+    out = location(f"s3://{s3_server.create_bucket()}/ray")
+    ray = ("--executor", "ray", "--ray-address", cluster.address)
+    stdout, _ = _finish(_run(dataset, out, cluster.env, *ray))
+    assert f"{FRAMES} done" in stdout
+    assert store_objects(out) == one_worker  # every shard, the manifest, _SUCCESS, quarantine

@@ -8,6 +8,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pyarrow.parquet as pq
 import pytest
@@ -28,7 +29,8 @@ from pipeline.io.manifest import (
     read_manifest,
 )
 from pipeline.io.shard_set import REPAIR, ShardSetError, open_shard_set
-from pipeline.io.shards import write_shard
+from pipeline.io.shards import open_shard, write_shard
+from pipeline.io.store import Location
 from tests.conftest import PROJECT_ROOT
 
 #: The configuration of conftest's synthetic_shards (two frames a shard, one a row group).
@@ -59,8 +61,9 @@ def out(synthetic_shards: Path, tmp_path: Path) -> Path:
     return copy
 
 
-def _damage(out: Path, damage: str) -> Path:
-    """Damage OUT/shards as `damage` says; returns the path the error names."""
+def _damage(out: Location, damage: str) -> Location:
+    """Damage OUT/shards as `damage` says (OUT a folder or an object store's prefix); returns
+    the path the error names."""
     shards = out / "shards"
     shard = shards / DAMAGED
     if damage == "truncated":
@@ -70,9 +73,9 @@ def _damage(out: Path, damage: str) -> Path:
         shard.unlink()
     elif damage == "extra":
         shard = shards / "train" / "train-00007.parquet"
-        shutil.copy(shards / DAMAGED, shard)
+        shard.write_bytes((shards / DAMAGED).read_bytes())
     elif damage == "other_configuration":  # the same rows, made with other settings
-        rows = pq.read_table(shard).to_pylist()
+        rows = open_shard(shard).read().to_pylist()
         write_shard(shard, rows, CONFIG.replace(allow_missing_right=True))
     elif damage == "no_success":
         (shards / SUCCESS_NAME).unlink()
@@ -88,6 +91,23 @@ def _one_line(capsys, *parts: str) -> None:
         assert part in lines[0], (part, lines[0])
 
 
+def reader_commands(shards: str, out: str, tmp_path: Path) -> dict[str, tuple[Any, list[str]]]:
+    """Every reader of shards as its command line runs it, on OUT/shards `shards` of OUT `out`
+    (folders or URIs): name -> (the CLI module, its argv); local outputs under tmp_path."""
+    ckpt = ["--ckpt", str(tmp_path / "no.pt")]  # the shards are refused before it is wanted
+    split = ["--shards", shards, "--split", "train"]
+    return {
+        "stats": (pipeline_cli, ["stats", "--shards", shards, "--out", str(tmp_path / "s")]),
+        "inspect": (pipeline_cli, ["inspect", "--shards", shards, "--frame", "000000"]),
+        "anchors": (pipeline_cli, ["anchors", "sweep", "--shards", shards]),
+        "verify": (pipeline_cli, ["verify", out]),
+        "train": (model_cli, ["train", "--shards", shards, "--out", str(tmp_path / "t")]),
+        "predict": (model_cli, ["predict", *ckpt, *split, "--out", str(tmp_path / "p")]),
+        "eval": (model_cli, ["eval", *ckpt, *split, "--out", str(tmp_path / "e")]),
+        "diagnose": (model_cli, ["diagnose", *ckpt, *split]),
+    }
+
+
 @pytest.mark.parametrize("damage", list(DAMAGES))
 def test_every_reader_names_the_damaged_shard_and_a_rerun_repairs_it(
     out: Path, synthetic_kitti: Path, tmp_path: Path, capsys, damage: str
@@ -99,46 +119,7 @@ def test_every_reader_names_the_damaged_shard_and_a_rerun_repairs_it(
         open_shard_set(shards)
     assert str(error.value).startswith(f"{named}: ") and DAMAGES[damage] in str(error.value)
     assert REPAIR in str(error.value)
-    ckpt = str(tmp_path / "no.pt")  # the shards are refused before a checkpoint is wanted
-    readers = {
-        "stats": (pipeline_cli, ["stats", "--shards", shards, "--out", str(tmp_path / "s")]),
-        "inspect": (pipeline_cli, ["inspect", "--shards", shards, "--frame", "000000"]),
-        "anchors": (pipeline_cli, ["anchors", "sweep", "--shards", shards]),
-        "verify": (pipeline_cli, ["verify", str(out)]),
-        "train": (model_cli, ["train", "--shards", shards, "--out", str(tmp_path / "t")]),
-        "predict": (
-            model_cli,
-            [
-                "predict",
-                "--ckpt",
-                ckpt,
-                "--shards",
-                shards,
-                "--split",
-                "train",
-                "--out",
-                str(tmp_path / "p"),
-            ],
-        ),  # fmt: skip
-        "eval": (
-            model_cli,
-            [
-                "eval",
-                "--ckpt",
-                ckpt,
-                "--shards",
-                shards,
-                "--split",
-                "train",
-                "--out",
-                str(tmp_path / "e"),
-            ],
-        ),  # fmt: skip
-        "diagnose": (
-            model_cli,
-            ["diagnose", "--ckpt", ckpt, "--shards", shards, "--split", "train"],
-        ),  # fmt: skip
-    }
+    readers = reader_commands(shards, str(out), tmp_path)
     for name, (cli, argv) in readers.items():
         assert cli.main(argv) == pipeline_cli.EXIT_BAD_INPUT, name
         _one_line(capsys, str(named), DAMAGES[damage])
