@@ -13,6 +13,7 @@ The two-node Ray cluster writing to the bucket is in tests/test_ray_cluster.py.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
@@ -21,9 +22,11 @@ import sys
 import time
 from pathlib import Path
 
+import pyarrow.fs as pafs
 import pytest
 
 from model import cli as model_cli
+from model.training.schedule import parse_shard_sets
 from pipeline import cli as pipeline_cli
 from pipeline.engine import RunOptions, run_pipeline
 from pipeline.io.kitti import discover_frames
@@ -158,18 +161,26 @@ def test_verify_finds_an_altered_byte_in_the_bucket_and_a_verifying_rerun_repair
     assert store_objects(copied) == store_objects(clean)
 
 
-def test_training_reads_its_shards_from_the_bucket(clean: StorePath, tmp_path: Path) -> None:
-    """`python -m model train --shards s3://...`, a DataLoader worker (forked, as `make train`'s
-    are) reading the row groups from the bucket, the held-out frames read in the trainer."""
+def test_training_reads_its_shards_from_the_bucket(
+    small_synthetic_shards: Path, bucket: str, tmp_path: Path
+) -> None:
+    """`python -m model train --shards s3://...` on conftest's half-scale set copied into the
+    bucket (as `aws s3 sync` would): two DataLoader workers (forked, as `make train`'s are, each
+    with a client of its own) read the row groups from the bucket, the trainer the held-out
+    frames. The disparity network alone: the detector adds time, not reads."""
+    out = location(f"s3://{bucket}/small")
+    pafs.copy_files(str(small_synthetic_shards.parent), out.path, destination_filesystem=out.fs)
     run = tmp_path / "run"
-    settings = [s for s in FAST if not s.startswith("num_workers=")] + ["num_workers=1"]
-    shards = str(clean / "shards")
+    settings = [s for s in FAST if not s.startswith("num_workers=")]
+    settings += ["num_workers=2", "network.detection=none"]
+    shards = str(out / "shards")
     result = _run("model", "train", "--shards", shards, "--out", str(run), "--max-steps", "2",
                   *settings)  # fmt: skip
     assert result.returncode == 0, result.stderr[-3000:]
     assert (run / "checkpoint.pt").is_file()
-    summary = (run / "summary.json").read_text()
-    assert f'"shards": "{shards}"' in summary and '"steps": 2' in summary
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["shards"] == shards and summary["steps"] == 2
+    assert summary["val_epe_px_after"] > 0  # the held-out frame was read and scored
 
 
 def test_a_bucket_that_is_not_there_is_one_line(
@@ -192,3 +203,9 @@ def test_locations_are_paths_or_objects_of_a_store(s3_server) -> None:
     assert (shards / "train").parent == shards and shards.name == "shards"
     with pytest.raises(StoreError, match=r"^nosuchscheme://x: not a location pyarrow.fs can open"):
         location("nosuchscheme://x")
+    # make train's `model schedule --shards`: a URI stays one, NAME=URI too (Path would drop a /).
+    sets = parse_shard_sets(["s3://bucket/a/shards", "raw=s3://bucket/b/shards"])
+    assert {name: str(where) for name, where in sets.items()} == {
+        "default": "s3://bucket/a/shards",
+        "raw": "s3://bucket/b/shards",
+    }
