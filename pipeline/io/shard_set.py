@@ -31,6 +31,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 
 import pyarrow as pa
+import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
 from pipeline.io.digests import file_digest
@@ -40,8 +41,9 @@ from pipeline.io.shards import (
     read_shard_footer,
     shard_metadata_of,
     shard_sizes,
+    store_shard_listing,
 )
-from pipeline.io.store import Location, StoreError, location
+from pipeline.io.store import Location, StoreError, StorePath, location
 from schemas.frames import SCHEMA_VERSION
 
 #: How every damage below is repaired: a rerun with the same options rebuilds what is wrong.
@@ -154,7 +156,10 @@ def open_shard_set(
 
 def _open_shard_set(root: Location, splits: Sequence[str] | None, schema_version: int) -> ShardSet:
     listed = _listed(root, splits)
-    on_disk = shard_sizes(root, splits)
+    # An object store's listing also gives what reading each footer would ask it for again.
+    infos = store_shard_listing(root, splits) if isinstance(root, StorePath) else {}
+    stored = isinstance(root, StorePath)
+    on_disk = {p: i.size for p, i in infos.items()} if stored else shard_sizes(root, splits)
     for path in on_disk:
         if path not in listed:
             raise _fail(path, f"not listed in {MANIFEST_NAME} (left from another run or copied in)")
@@ -170,7 +175,7 @@ def _open_shard_set(root: Location, splits: Sequence[str] | None, schema_version
             first = (path, entry.config_hash)
         elif entry.config_hash != first[1]:
             raise _fail(path, f"made with another pipeline configuration than {first[0].name}")
-        footers[path] = _checked_footer(path, entry, schema_version)
+        footers[path] = _checked_footer(path, entry, schema_version, infos.get(path))
     return ShardSet(root, footers, listed, first[1] if first else "")
 
 
@@ -186,11 +191,13 @@ def _size_problem(path: Location, size: int, entry: ShardEntry) -> str:
     return f"{size} bytes, {MANIFEST_NAME} lists {entry.bytes} (truncated or altered)"
 
 
-def _checked_footer(path: Location, entry: ShardEntry, schema_version: int) -> pq.FileMetaData:
+def _checked_footer(
+    path: Location, entry: ShardEntry, schema_version: int, info: pafs.FileInfo | None = None
+) -> pq.FileMetaData:
     """The shard's footer, its schema version and configuration hash checked against the
-    reader's and the manifest's."""
+    reader's and the manifest's (info: an object's, from the listing)."""
     try:
-        footer = read_shard_footer(path)  # the readers' own read of it, done once
+        footer = read_shard_footer(path, info)  # the readers' own read of it, done once
         meta = shard_metadata_of(footer, path)
     except (*PARQUET_ERRORS, ValueError) as error:
         raise _fail(path, f"unreadable Parquet footer ({_one_line(error)})") from None

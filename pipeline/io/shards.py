@@ -162,7 +162,7 @@ def list_shards(shards: str | Location, splits: Sequence[str] | None = None) -> 
     a write in progress are left out."""
     root = location(shards)
     if isinstance(root, StorePath):
-        return list(_store_shard_sizes(root, splits))
+        return list(store_shard_listing(root, splits))
     candidates = (
         root.rglob("*.parquet")
         if splits is None
@@ -176,26 +176,25 @@ def shard_sizes(shards: str | Location, splits: Sequence[str] | None = None) -> 
     rather than a request a shard)."""
     root = location(shards)
     if isinstance(root, StorePath):
-        return _store_shard_sizes(root, splits)
+        return {path: info.size for path, info in store_shard_listing(root, splits).items()}
     return {path: path.stat().st_size for path in list_shards(root, splits)}
 
 
-def _store_shard_sizes(root: StorePath, splits: Sequence[str] | None) -> dict[Location, int]:
-    """shard_sizes under an object store's prefix: every depth when splits is None, else the
-    objects directly in each split's folder (as a glob of the folder)."""
+def store_shard_listing(
+    root: StorePath, splits: Sequence[str] | None = None
+) -> dict[Location, pafs.FileInfo]:
+    """list_shards' objects under an object store's prefix -> their FileInfo (size, time), from
+    one listing: every depth when splits is None, else the objects directly in each split's
+    folder (as a glob of the folder)."""
     folders = [root] if splits is None else [root / split for split in splits]
-    sizes: dict[Location, int] = {}
+    found: dict[Location, pafs.FileInfo] = {}
     for folder in folders:
-        for path, size in folder.files().items():
-            below = path.relative_to(folder)
-            direct = splits is None or len(below.parts) == 1
-            if (
-                direct
-                and path.name.endswith(".parquet")
-                and not path.name.startswith(TEMPORARY_PREFIX)
-            ):
-                sizes[path] = size
-    return dict(sorted(sizes.items()))
+        for path, info in folder.listing().items():
+            direct = splits is None or len(path.relative_to(folder).parts) == 1
+            name = path.name
+            if direct and name.endswith(".parquet") and not name.startswith(TEMPORARY_PREFIX):
+                found[path] = info
+    return dict(sorted(found.items()))
 
 
 #: Footers read by this process, by (path, size, mtime, inode): the shard-set check on opening
@@ -209,11 +208,12 @@ _FOOTERS: dict[tuple[Location, int, int, int], pq.FileMetaData] = {}
 _FOOTERS_KEPT = 4096
 
 
-def read_shard_footer(path: str | Location) -> pq.FileMetaData:
-    """The Parquet footer of one shard file (or object), read once while it is unchanged."""
+def read_shard_footer(path: str | Location, info: pafs.FileInfo | None = None) -> pq.FileMetaData:
+    """The Parquet footer of one shard file (or object), read once while it is unchanged. info:
+    an object's FileInfo from a listing just made, which spares a request for it."""
     path = location(path)
     if isinstance(path, StorePath):
-        info = path.info()
+        info = info or path.info()
         if info.type != pafs.FileType.File:
             raise FileNotFoundError(f"{path}: no such object")
         key = (path, info.size, info.mtime_ns or 0, 0)

@@ -226,11 +226,16 @@ class StorePath:
     def files(self) -> dict[StorePath, int]:
         """Every object below this prefix, at any depth -> its size in bytes (one listing, a
         request a thousand objects on S3); empty when there is none."""
+        return {path: info.size for path, info in self.listing().items()}
+
+    def listing(self) -> dict[StorePath, pafs.FileInfo]:
+        """Every object below this prefix, at any depth -> its FileInfo (size, modification
+        time), from one listing; empty when there is none."""
         selector = pafs.FileSelector(self.path, recursive=True, allow_not_found=True)
         with _failing_as(str(self), "listing"):
             infos = self.filesystem.get_file_info(selector)
         return {
-            StorePath(self.fs, info.path, self.scheme, self.made_in): info.size
+            StorePath(self.fs, info.path, self.scheme, self.made_in): info
             for info in infos
             if info.type == pafs.FileType.File
         }
