@@ -141,19 +141,25 @@ def test_the_trainer_refuses_a_truncated_shard_in_one_line(out: Path, tmp_path: 
     )
 
 
+def alter_a_byte_that_only_verify_finds(out, capsys) -> None:
+    """Flip one bit of OUT's DAMAGED shard (a folder or a bucket's prefix), the size unchanged:
+    the cheap check on read passes it, `verify` names it in one line."""
+    shard = out / "shards" / DAMAGED
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    shard.write_bytes(bytes(data))
+    open_shard_set(out / "shards")
+    assert pipeline_cli.main(["verify", str(out)]) == pipeline_cli.EXIT_BAD_INPUT
+    _one_line(capsys, str(shard), "content digest", "bytes altered")
+
+
 def test_verify_finds_an_altered_byte_and_a_verifying_rerun_repairs_it(
     out: Path, synthetic_kitti: Path, capsys
 ) -> None:
     clean = _outputs(out)
     assert pipeline_cli.main(["verify", str(out)]) == 0
     assert "verified 3 shards" in capsys.readouterr().out
-    shard = out / "shards" / DAMAGED
-    data = bytearray(shard.read_bytes())
-    data[len(data) // 2] ^= 0x01  # one bit, the size unchanged: only the digest tells
-    shard.write_bytes(bytes(data))
-    open_shard_set(out / "shards")  # the cheap check on read passes it
-    assert pipeline_cli.main(["verify", str(out)]) == pipeline_cli.EXIT_BAD_INPUT
-    _one_line(capsys, str(shard), "content digest", "bytes altered")
+    alter_a_byte_that_only_verify_finds(out, capsys)
     refs = discover_frames(synthetic_kitti)
     kept = run_pipeline(refs, out, CONFIG, RunOptions(progress=False))
     assert kept.shards_built == 0  # sizes as listed: kept without --verify

@@ -43,7 +43,14 @@ from pipeline.io.store import StoreError, StorePath, location, staged_files
 from tests.conftest import PROJECT_ROOT
 from tests.s3_server import store_objects
 from tests.test_engine import _outputs
-from tests.test_shard_set import CONFIG, DAMAGED, DAMAGES, _damage, _one_line, reader_commands
+from tests.test_shard_set import (
+    CONFIG,
+    DAMAGES,
+    _damage,
+    _one_line,
+    alter_a_byte_that_only_verify_finds,
+    reader_commands,
+)
 from tests.test_train import FAST
 
 #: conftest's synthetic_shards configuration (CONFIG), on the command line; one worker.
@@ -148,13 +155,7 @@ def test_every_reader_names_the_damaged_object_and_a_rerun_repairs_it(
 def test_verify_finds_an_altered_byte_in_the_bucket_and_a_verifying_rerun_repairs_it(
     copied: StorePath, clean: StorePath, synthetic_kitti: Path, capsys
 ) -> None:
-    shard = copied / "shards" / DAMAGED
-    data = bytearray(shard.read_bytes())
-    data[len(data) // 2] ^= 0x01  # one bit, the size unchanged: only the digest tells
-    shard.write_bytes(bytes(data))
-    open_shard_set(copied / "shards")  # the cheap check on read passes it
-    assert pipeline_cli.main(["verify", str(copied)]) == pipeline_cli.EXIT_BAD_INPUT
-    _one_line(capsys, str(shard), "content digest", "bytes altered")
+    alter_a_byte_that_only_verify_finds(copied, capsys)
     refs = discover_frames(synthetic_kitti)
     options = RunOptions(progress=False, workers=1, verify=True)
     assert run_pipeline(refs, copied, CONFIG, options).shards_built == 1
