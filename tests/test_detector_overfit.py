@@ -1,5 +1,6 @@
 """The whole label -> target -> loss -> decode chain, end to end: a tiny network overfits one crop
-of one synthetic frame and must then find its car, as a proposal and as a decoded 3D box.
+of one synthetic frame; every part of its loss must fall, and it must then find its car, as a
+proposal and as a decoded 3D box.
 
 A break anywhere (anchors and their targets, the crop re-indexing, the focal loss, RoI sampling,
 the object code, proposal decoding, the result-line geometry) leaves the car unfound.
@@ -35,6 +36,8 @@ CROP = (96, 192)
 STEPS, LEARNING_RATE = 70, 3e-3
 #: What the overfit network must reach on its own crop.
 MIN_PROPOSAL_IOU, MIN_BOX_IOU_3D = 0.5, 0.5
+#: Each loss part, averaged over the last LAST_STEPS steps, must end below LOSS_DROP of its first.
+LAST_STEPS, LOSS_DROP = 5, 0.75
 
 
 @pytest.fixture(scope="module")
@@ -69,13 +72,18 @@ def test_tiny_detector_overfits_one_crop(half_resolution_shards: Path) -> None:
     torch.manual_seed(0)
     network = StereoObjectMatchingNet(config.network, pipeline).train()
     optimiser = torch.optim.Adam(network.parameters(), lr=LEARNING_RATE)
-    start = time.perf_counter()
+    start, history = time.perf_counter(), []
     for _ in range(STEPS):
         losses = compute_losses(network(batch), batch, config)
         optimiser.zero_grad()
         losses["total"].backward()
         optimiser.step()
+        history.append({k: float(v.detach()) for k, v in losses.items()})
     seconds = time.perf_counter() - start
+    first = history[0]
+    last = {k: np.mean([h[k] for h in history[-LAST_STEPS:]]) for k in first}
+    for part in ("total", "disp", "rpn", "header"):  # every part learns, not only the dominant one
+        assert last[part] < LOSS_DROP * first[part], (part, first, last, seconds)
 
     network.eval()
     with torch.no_grad():

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 
 import numpy as np
 import pytest
@@ -44,8 +43,6 @@ LIDAR_FRACTION = 0.3  # share of pixels with a disparity target
 POSITIVE_IOU, NEGATIVE_IOU = 0.5, 0.35
 THREADS = 2
 #: Overfitting: the mean of the last steps' losses against the first step's.
-LAST_STEPS = 5
-DETECTION_DROP = 0.75
 
 
 @pytest.fixture(autouse=True)
@@ -472,28 +469,6 @@ def test_losses_known_values() -> None:
 
 
 # ----------------------------------------------------------------------------- training
-def test_tiny_preset_overfits_one_batch() -> None:
-    train, pipeline = fast_configs()
-    model = _seeded_model(train, pipeline).train()
-    batch = make_batch(pipeline)
-    optimiser = torch.optim.Adam(model.parameters(), lr=1e-3)
-    history = []
-    start = time.perf_counter()
-    for _ in range(100):
-        losses = compute_losses(model(batch), batch, train)
-        optimiser.zero_grad()
-        losses["total"].backward()
-        optimiser.step()
-        history.append({k: float(v.detach()) for k, v in losses.items()})
-    first = history[0]
-    last = {k: np.mean([h[k] for h in history[-LAST_STEPS:]]) for k in first}
-    report = (first, last, f"{time.perf_counter() - start:.1f} s")
-    assert last["total"] < 0.5 * first["total"], report
-    # Every part learns, not only the dominant disparity loss.
-    for part in ("disp", "rpn", "header"):
-        assert last[part] < DETECTION_DROP * first[part], report
-
-
 def test_disparity_loss_without_targets_still_backpropagates() -> None:
     train, pipeline = fast_configs(detection="none")
     model = _seeded_model(train, pipeline).train()

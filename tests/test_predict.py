@@ -179,9 +179,13 @@ def test_a_tiny_ablation_writes_its_tables_json_and_figure(
     warm = json.loads((tmp_path / "method_5/seed_0/warmup/summary.json").read_text())
     assert warm["freeze_stereo"] and warm["init_checkpoint"] == continued["init_checkpoint"]
     assert warm["gradients_at_start"] is None  # the stereo network is fixed there
+    # A run's depth before training is its init run's after, read from that run's summary.
+    assert warm["held_out_before_inherited"] and not shared["held_out_before_inherited"]
+    assert warm["held_out_before"] == shared["held_out_after"]
     joint = json.loads((tmp_path / "method_5/seed_0/joint/summary.json").read_text())
     assert not joint["freeze_stereo"] and joint["batch_norm"] == "running"
     assert joint["init_checkpoint"].endswith("warmup/checkpoint.pt")
+    assert joint["held_out_before_inherited"] and joint["held_out_before"] == warm["held_out_after"]
     norms = joint["gradients_at_start"]["gradient_norm"]
     assert norms["disp"]["features"] > 0 and norms["disp"]["volume"] > 0
     assert 0 <= joint["gradients_at_start"]["roi_kept_share"] <= 1

@@ -90,6 +90,12 @@ class InitReport:
     missing: tuple[str, ...]  # in the network, not in the checkpoint: left as initialised
     unexpected: tuple[str, ...]  # in the checkpoint, not in the network: ignored
 
+    @property
+    def stereo_complete(self) -> bool:
+        """Whether every stereo weight came from the checkpoint (only detector heads are new), so
+        the network's disparity is the checkpoint's."""
+        return all(key.startswith(_DETECTOR_PREFIXES) for key in self.missing)
+
     def lines(self) -> list[str]:
         """A human-readable account, one line each."""
 

@@ -43,6 +43,7 @@ from model.network.stereo_net import StereoObjectMatchingNet
 from model.training.checkpoint import (
     CHECKPOINT_NAME,
     PIPELINE_CONFIG_KEY,
+    InitReport,
     init_weights,
     load_checkpoint,
     rng_state,
@@ -279,6 +280,23 @@ def validation_errors(trainer: Trainer) -> dict[str, Any] | None:
                            trainer.config.val_frames, classes)  # fmt: skip
 
 
+def inherited_errors(report: InitReport | None, shards: str,
+                     trainer: Trainer) -> dict[str, Any] | None:  # fmt: skip
+    """The held-out errors the --init checkpoint's own run measured after it (its summary.json),
+    where they are this network's before training: every stereo weight loaded, the same shards,
+    frames and precision. None where they are not, and the errors are measured again."""
+    if report is None or not report.stereo_complete:
+        return None
+    summary_path = report.checkpoint.parent / SUMMARY_NAME
+    if not summary_path.is_file():
+        return None
+    summary = json.loads(summary_path.read_text())
+    same_frames = summary.get("config", {}).get("val_frames") == trainer.config.val_frames
+    if summary.get("shards") != shards or summary.get("precision") != trainer.precision:
+        return None
+    return summary.get("held_out_after") if same_frames else None
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_shards_flag(parser, "folder with train/ (and val/) shards")
     parser.add_argument("--out", required=True, help="run folder: checkpoint, metrics, plots")
@@ -313,6 +331,7 @@ def run(args: argparse.Namespace) -> int:
     config = trainer.config  # the network follows the shards' grid and anchors
     if args.resume and args.init:
         raise SystemExit("--resume continues a run; --init starts a new one: give one of them")
+    report = None
     if args.resume:
         trainer.resume()
     else:
@@ -324,13 +343,15 @@ def run(args: argparse.Namespace) -> int:
                 print("\n".join(report.lines()))
         if place.is_main:
             (out_dir / METRICS_NAME).unlink(missing_ok=True)
-    before = None
+    before, inherited = None, False
     if place.is_main:
         previous = out_dir / SUMMARY_NAME
         if args.resume and previous.is_file():
             before = json.loads(previous.read_text()).get("held_out_before")
         elif not args.resume:
-            before = validation_errors(trainer)
+            before = inherited_errors(report, str(args.shards), trainer)
+            inherited = before is not None
+            before = before if inherited else validation_errors(trainer)
     probe = None
     if place.is_main and not args.resume and joint_with_detection(config):
         trainer.dataset.set_epoch(0)
@@ -346,6 +367,7 @@ def run(args: argparse.Namespace) -> int:
                    "init_checkpoint": args.init, "freeze_stereo": config.freeze_stereo,
                    "batch_norm": config.batch_norm, "precision": trainer.precision,
                    "held_out_before": before, "held_out_after": after,
+                   "held_out_before_inherited": inherited,
                    "gradients_at_start": probe,
                    "val_epe_px_before": _whole(before), "val_epe_px_after": _whole(after),
                    "config": config.to_dict()}  # fmt: skip
