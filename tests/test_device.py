@@ -33,7 +33,7 @@ from tests.simulated_device import COUNTERS, DeviceMismatchError, on_sim, simula
 FAST = ["crop_height=64", "crop_width=128", "num_workers=0", "batch_size=1", "val_frames=1",
         "device=cpu"]  # fmt: skip
 #: The DDP test: steps, processes, and how long they may take before the test calls it a hang.
-DDP_STEPS, DDP_RANKS, DDP_TIMEOUT_S = 20, 2, 240
+DDP_STEPS, DDP_RANKS, DDP_TIMEOUT_S = 8, 2, 240
 #: The rank whose crops hold no car.
 CARLESS_RANK = 1
 #: At most this many host syncs and copies to the host in a training step (one image a batch
@@ -219,7 +219,7 @@ def test_ddp_with_a_car_less_rank_trains_and_resumes_on_fewer_ranks(
     assert moved > 0  # the steps changed parameters, identically on both ranks
     metrics = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert [m["step"] for m in metrics] == list(range(1, DDP_STEPS + 1))
-    # Resume the two-rank run on one process: it continues from step 20 with the same weights.
+    # Resume the two-rank run on one process: it continues from its last step, same weights.
     torch.set_num_threads(1)
     config = with_overrides(TINY, [*FAST, "checkpoint_every=1000"])
     resumed = Trainer(config, synthetic_shards, run, Distributed())

@@ -13,12 +13,14 @@ import pytest
 import torch
 
 from model.config import TINY, with_overrides
-from model.evaluation.report import evaluate_checkpoint, write_report
+from model.evaluation.report import FITS_ROW, NETWORK_ROW, evaluate_checkpoint, write_report
 from model.metrics.detections import parse_results
 from model.prediction.predict import Detections, result_labels
-from model.training.train import Distributed, Trainer
 from pipeline.io.rows import calibration_from_row, labels_from_objects
 from tests.test_train import FAST
+
+#: Prediction with the header's boxes as they come (no depth or footprint fit).
+NO_FITS = ["network.depth_from_disparity=false", "network.footprint_from_disparity=false"]
 
 
 def test_result_lines_recover_a_labelled_object(synthetic_shards: Path) -> None:
@@ -77,19 +79,18 @@ def test_eval_writes_kitti_files_and_a_report(
     assert "| one step | network | Car |" in report and "Abs Rel" in report
     assert scores["fits"] and "| one step | network + fits | Car |" in report
     assert set(scores["detection_network"]) == set(scores["detection"])
+    assert set(scores["box_errors"]) == {NETWORK_ROW, FITS_ROW}
     with pytest.raises(FileNotFoundError):
         evaluate_checkpoint(run / "checkpoint.pt", synthetic_shards, tmp_path / "x", "nosplit")
 
 
 def test_an_evaluation_reads_each_footer_and_row_group_once(
-    synthetic_shards: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    synthetic_shards: Path, evaluated_model: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Counted on pyarrow's own readers, which keep running: footers, row groups, and the
     whole-file readers that an evaluation must not use again (tables, schemas, datasets)."""
     torch.set_num_threads(2)
-    run = tmp_path / "run"
-    run.mkdir()
-    Trainer(with_overrides(TINY, FAST), synthetic_shards, run, Distributed()).fit(1, False)
+    run = evaluated_model["run"]
     calls: Counter = Counter()
     opened = pq.ParquetFile.__init__, pq.ParquetFile.read_row_group
 
@@ -113,7 +114,9 @@ def test_an_evaluation_reads_each_footer_and_row_group_once(
     for name in ("read_metadata", "read_table", "read_schema", "ParquetDataset"):
         monkeypatch.setattr(pq, name, counted(name, getattr(pq, name)))
     monkeypatch.setattr(ds, "dataset", counted("dataset", ds.dataset))
-    evaluate_checkpoint(run / "checkpoint.pt", synthetic_shards, tmp_path / "eval")
+    # Without the fits (cheaper, and the case where data/ holds the network's own boxes).
+    scores = evaluate_checkpoint(run / "checkpoint.pt", synthetic_shards, tmp_path / "eval",
+                                 overrides=NO_FITS)  # fmt: skip
     files = sorted((synthetic_shards / "val").glob("*.parquet"))
     monkeypatch.undo()
     footers = {key: n for key, n in calls.items() if key[0] == "read_metadata"}
@@ -127,6 +130,9 @@ def test_an_evaluation_reads_each_footer_and_row_group_once(
     }
     assert set(groups) == expected and set(groups.values()) == {1}
     assert not [key for key in calls if key[0] not in ("read_metadata", "row group")]
+    assert not scores["fits"] and set(scores["box_errors"]) == {NETWORK_ROW}
+    report = write_report(tmp_path, "test", {"no fits": scores}).read_text()
+    assert "| no fits | network | Car |" in report and FITS_ROW not in report
 
 
 def test_ablation_rows_are_distinct_but_method_9_is_method_5() -> None:

@@ -322,6 +322,8 @@ def evaluate_checkpoint(checkpoint: Path, shards: Location, out_dir: Path, split
     scores = score_predictions(out_dir, calibrations, classes)
     scores["classes"] = classes
     scores["fits"] = index["fits"]
+    if not scores["fits"]:  # data/ then holds the network's own boxes: no "network + fits" row
+        scores["box_errors"].pop(FITS_ROW, None)
     vkitti2_frames = [frame for frame, r in records.items() if r["dataset"] == VKITTI2]
     if vkitti2_frames:
         scores["vkitti2"] = dense_depth_scores(out_dir, calibrations, vkitti2_frames)
