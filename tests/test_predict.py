@@ -195,6 +195,8 @@ def test_a_tiny_ablation_writes_its_tables_json_and_figure(
     norms = joint["gradients_at_start"]["gradient_norm"]
     assert norms["disp"]["features"] > 0 and norms["disp"]["volume"] > 0
     assert 0 <= joint["gradients_at_start"]["roi_kept_share"] <= 1
+    cosines = joint["gradients_at_start"]["cosine_disp_detection"]
+    assert all(-1 <= cosines[part] <= 1 for part in ("volume", "features")), cosines
     figures = result["methods"]["5: + select (RoISelect)"]["figures"]
     assert figures["rmse_m"]["values"] == [figures["rmse_m"]["mean"]]
     text = report.read_text()

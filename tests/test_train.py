@@ -11,6 +11,7 @@ import torch
 
 from model.config import TINY, with_overrides
 from model.data.collate import collate
+from model.training.gradients import _cosine, _summed
 from model.training.train import METRICS_NAME, Distributed, Trainer, main
 
 #: Small crops and no DataLoader workers keep each step to a fraction of a second on a CPU.
@@ -86,3 +87,18 @@ def test_frozen_stereo_network_stays_fixed_while_the_heads_train(
     trained = {id(p) for group in trainer.optimizer.param_groups for p in group["params"]}
     assert trained == {id(p) for n, p in network.named_parameters() if n.split(".")[0] in
                        ("rpn", "header")}  # fmt: skip
+
+
+def test_the_gradient_cosine_takes_a_set_of_gradients_as_one_vector() -> None:
+    """gradients._cosine over parameter lists with absent gradients (a head's unused branch):
+    the same direction 1, reversed -1, across 0, and NaN where one side sends nothing."""
+    first = [torch.tensor([1.0, 0.0]), None, torch.tensor([[2.0]])]
+    assert _cosine(first, [2 * first[0], None, 2 * first[2]]) == pytest.approx(1.0)
+    assert _cosine(first, [-first[0], None, -first[2]]) == pytest.approx(-1.0)
+    # A part only one side has counts in that side's norm: -5 / (sqrt(5) sqrt(5 + 3)).
+    assert _cosine(first, [-first[0], torch.ones(3), -first[2]]) == pytest.approx(-5 / 40**0.5)
+    assert _cosine(first, [torch.tensor([0.0, 5.0]), None, None]) == pytest.approx(0.0)
+    assert torch.isnan(torch.tensor(_cosine(first, [None, None, None])))
+    summed = _summed(first, [torch.ones(2), None, None])
+    assert torch.equal(summed[0], torch.tensor([2.0, 1.0])) and summed[1] is None
+    assert torch.equal(summed[2], first[2])

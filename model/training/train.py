@@ -372,7 +372,8 @@ def run(args: argparse.Namespace) -> int:
                    "val_epe_px_before": _whole(before), "val_epe_px_after": _whole(after),
                    "config": config.to_dict()}  # fmt: skip
         (out_dir / SUMMARY_NAME).write_text(json.dumps(summary, indent=2) + "\n")
-        plot_loss_curve(out_dir / METRICS_NAME, out_dir / "loss_curve.png")
+        if (out_dir / METRICS_NAME).is_file():  # none after --max-steps 0 (a probe only)
+            plot_loss_curve(out_dir / METRICS_NAME, out_dir / "loss_curve.png")
         whole = f"{_px(_whole(before))} -> {_px(_whole(after))}"
         band = f"{_px(_band(before))} -> {_px(_band(after))}"
         print(f"trained {steps} steps in {seconds:.0f} s ({trainer.precision}); held-out "
