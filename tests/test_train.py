@@ -63,6 +63,18 @@ def test_a_short_run_writes_its_outputs(shards: Path, tmp_path: Path) -> None:
     assert payload["step"] == 3 and set(payload) >= {"model", "optimizer", "scheduler", "rng"}
     assert main([*args[: -len(FAST)], "--resume", "--max-steps", "4", *FAST]) == 0
     assert sorted(_losses(run)) == [1, 2, 3, 4]
+    # --max-steps 0 from a checkpoint: the gradient probe of its weights alone, no training.
+    probe = tmp_path / "probe"
+    init = ["--init", str(run / "checkpoint.pt"), "--max-steps", "0"]
+    assert main(["--shards", str(shards), "--out", str(probe), *init, *FAST]) == 0
+    summary = json.loads((probe / "summary.json").read_text())
+    assert summary["steps"] == 0 and not (probe / "loss_curve.png").exists()
+    cosines = summary["gradients_at_start"]["cosine_disp_detection"]
+    assert all(-1 <= cosines[part] <= 1 for part in ("volume", "features")), cosines
+    probed = torch.load(probe / "checkpoint.pt", weights_only=True)["model"]
+    trained = torch.load(run / "checkpoint.pt", weights_only=True)["model"]
+    changed = [name for name in trained if not torch.equal(probed[name], trained[name])]
+    assert not changed, changed
 
 
 def test_frozen_stereo_network_stays_fixed_while_the_heads_train(

@@ -7,8 +7,9 @@ with respect to the detector's input volume (V, or the aggregated cost) and to t
 extractor's parameters, the cosine between the disparity loss's gradient and the detection
 losses' (L_rpn + header_weight * L_header: whether detection pulls the stereo network the way the
 disparity loss does, against it, or across it), and the share of the RoI voxels that RoISelect
-keeps (the header's gradient reaches only those). The global RNG states are restored
-afterwards, so a probed run trains exactly as an unprobed one.
+keeps (the header's gradient reaches only those). The global RNG states and the network's
+buffers (batch norm's running statistics) are restored afterwards, so a probed run trains
+exactly as an unprobed one.
 """
 
 from __future__ import annotations
@@ -66,6 +67,8 @@ def loss_gradient_norms(
     ("cosine_disp_detection"), and of the share of RoI voxels RoISelect keeps (None without a
     header)."""
     state, was_training = rng_state(device), network.training
+    # Forward passes in training mode move batch norm's running statistics: kept, put back.
+    buffers = {name: buffer.clone() for name, buffer in network.named_buffers()}
     network.train()
     features = [p for p in network.features.parameters() if p.requires_grad]
     weights = {"disp": 1.0, "rpn": 1.0, "header": config.header_weight}
@@ -94,6 +97,9 @@ def loss_gradient_norms(
             found.setdefault("roi_kept_share", []).append(float(outputs["roi_kept_share"]))
         network.zero_grad(set_to_none=True)
     network.train(was_training)
+    with torch.no_grad():
+        for name, buffer in network.named_buffers():
+            buffer.copy_(buffers[name])
     set_rng_state(state, device)
     medians = {key: float(np.nanmedian(values)) if np.isfinite(values).any() else None
                for key, values in found.items()}  # fmt: skip
