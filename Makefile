@@ -67,7 +67,8 @@ stats: setup
 
 # The shard set's site; an evaluation of these shards (EVAL_OUT) adds its figures to frame pages.
 report: setup
-	$(PY) -m pipeline report $(OUT) $(if $(wildcard $(EVAL_OUT)/metrics.json),--eval $(EVAL_OUT))
+	$(PY) -m pipeline report $(OUT) $(if $(wildcard $(EVAL_OUT)/metrics.json),--eval $(EVAL_OUT)) \
+	    $(if $(WORKERS),--workers $(WORKERS))
 
 # Label stages only (no LiDAR); without DATA on the synthetic set `make stages` generates.
 anchor-sweep: setup

@@ -210,7 +210,8 @@ def command_report(args: argparse.Namespace) -> int:
         raise ValueError(
             f"{args.out}: the report reads and writes a local OUT, not an object store"
         )
-    index = write_report(Path(args.out), settings, [Path(p) for p in args.eval or ()])
+    eval_dirs = [Path(p) for p in args.eval or ()]
+    index = write_report(Path(args.out), settings, eval_dirs, args.workers)
     print(f"wrote {index}: open it in a browser (file://{index.resolve()})")
     return 0
 
@@ -354,6 +355,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=ReportConfig.detail_frames,
         help="frames, first in the gallery, whose pages get the bird's-eye and occupancy pictures",
+    )
+    report.add_argument(
+        "--workers", type=int, help="processes drawing the frames' pictures (default: the cores)"
     )
     report.set_defaults(handler=command_report)
 

@@ -4,9 +4,10 @@ browser loads on opening the report, at growing set sizes (synthetic frames at l
 For each size N: the synthetic set is generated and built once (`python -m pipeline run
 --synthetic-frames N --synthetic-scale S`, kept between runs in --work), then, --repeats times,
 alternating: reading the report's columns of every shard row (pyarrow, to Python rows, as the
-report does) and writing the whole report. Printed: medians, the report's extra seconds over the
-read and per frame (flat per-frame cost: the extra time grows linearly, so it extrapolates to
-KITTI's 7,481 frames), and the bytes of index.html with its first page of thumbnails.
+report does) and writing the whole report, its pictures drawn by one process and by --workers
+(default: the core count). Printed: medians, the report's extra seconds over the read and per
+frame (flat per-frame cost: the extra time grows linearly, so it extrapolates to KITTI's 7,481
+frames), and the bytes of index.html with its first page of thumbnails.
 
     .venv/bin/python scripts/bench_report.py [--frames 256 1024] [--scale 0.25] [--json FILE]
 """
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import statistics
 import subprocess
@@ -66,28 +68,34 @@ def main() -> int:
     parser.add_argument("--scale", type=float, default=0.25, help="times KITTI's resolution")
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--work", default="out/bench_report", help="where the sets are built")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--json", help="also write the results here")
     args = parser.parse_args()
     results = []
     for frames in args.frames:
         out = Path(args.work) / f"frames_{frames}_scale_{args.scale:g}"
         build(out, frames, args.scale)
-        reads, reports = [], []
+        reads: list[float] = []
+        reports: dict[int, list[float]] = {1: [], args.workers: []}
         for _ in range(args.repeats):
             start = time.perf_counter()
             rows = read_shards(out / "shards")
             reads.append(time.perf_counter() - start)
-            start = time.perf_counter()
-            index = write_report(out)
-            reports.append(time.perf_counter() - start)
-        read_s, report_s = statistics.median(reads), statistics.median(reports)
-        extra = report_s - read_s
-        result = {"frames": rows, "scale": args.scale, "read_s": read_s, "report_s": report_s,
+            for workers, seconds in reports.items():
+                start = time.perf_counter()
+                index = write_report(out, workers=workers)
+                seconds.append(time.perf_counter() - start)
+        read_s = statistics.median(reads)
+        report_s = {workers: statistics.median(seconds) for workers, seconds in reports.items()}
+        extra = report_s[args.workers] - read_s
+        result = {"frames": rows, "scale": args.scale, "read_s": read_s, "workers": args.workers,
+                  "report_s": report_s[args.workers], "report_one_worker_s": report_s[1],
                   "extra_s": extra, "extra_ms_per_frame": 1000 * extra / rows,
                   "first_page_bytes": first_page_bytes(index)}  # fmt: skip
         results.append(result)
-        print(f"{rows} frames at scale {args.scale:g}: read {read_s:.1f} s, report {report_s:.1f} s"
-              f" (median of {args.repeats}); extra {extra:.1f} s = "
+        print(f"{rows} frames at scale {args.scale:g}: read {read_s:.1f} s, report "
+              f"{report_s[args.workers]:.1f} s with {args.workers} workers, {report_s[1]:.1f} s "
+              f"with one (medians of {args.repeats}); extra {extra:.1f} s = "
               f"{result['extra_ms_per_frame']:.1f} ms a frame; index.html with its first page "
               f"{result['first_page_bytes'] / 1e6:.2f} MB")  # fmt: skip
     per_frame = results[-1]["extra_ms_per_frame"]

@@ -5,14 +5,17 @@ Pictures of every frame (JPEG, for the web): a thumbnail (the left image with th
 2D boxes and projected 3D boxes over it, ReportConfig.thumbnail_width_px wide), and full size the
 boxes and disparity pictures of `make inspect`. The bird's-eye view and occupancy pictures, drawn
 by matplotlib at about a quarter of a second each, are drawn for the detail frames only
-(draw_details): the first of the gallery's order.
+(draw_details): the first of the gallery's order. The per-frame pictures are drawn a shard a task
+by worker processes (read_frames), in the shards' order whatever the worker count.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -184,17 +187,34 @@ def draw_pictures(row: dict[str, Any], folder: Path, settings: ReportConfig) -> 
     return pictures
 
 
-def read_frames(
-    files: Sequence[Path], folder: Path, settings: ReportConfig
-) -> Iterator[FrameSummary]:
-    """Every row of the shard files once, in file order: summarised, its pictures drawn."""
-    folder.mkdir(parents=True, exist_ok=True)
-    dataset = ds.dataset(list(files), format="parquet")
-    for batch in dataset.to_batches(columns=list(PICTURE_COLUMNS), batch_size=settings.batch_rows):
+def _frames_of_shard(path: Path, folder: Path, settings: ReportConfig) -> list[FrameSummary]:
+    """Every row of one shard file, in row order: summarised, its pictures drawn into folder."""
+    frames = []
+    for batch in ds.dataset(path, format="parquet").to_batches(
+        columns=list(PICTURE_COLUMNS), batch_size=settings.batch_rows
+    ):
         for row in batch.to_pylist():
             summary = summarise(row)
             summary.pictures = draw_pictures(row, folder, settings)
-            yield summary
+            frames.append(summary)
+    return frames
+
+
+def read_frames(
+    files: Sequence[Path], folder: Path, settings: ReportConfig, workers: int = 1
+) -> Iterator[FrameSummary]:
+    """Every row of the shard files once, in file order: summarised, its pictures drawn; a shard
+    a task for `workers` processes when more than one (a worker holds one shard's rows, so the
+    memory stays a shard's whatever the set's size)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    of_shard = partial(_frames_of_shard, folder=folder, settings=settings)
+    if workers <= 1 or len(files) <= 1:
+        for path in files:
+            yield from of_shard(path)
+        return
+    with ProcessPoolExecutor(min(workers, len(files))) as pool:
+        for frames in pool.map(of_shard, files):
+            yield from frames
 
 
 def _picture_size(path: Path) -> Picture:

@@ -14,6 +14,7 @@ copied, without a server, network or JavaScript. The folder is rewritten whole o
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from collections.abc import Sequence
 from pathlib import Path
@@ -74,9 +75,13 @@ def _selection(shards: Path) -> dict[str, Any] | None:
 
 
 def write_report(
-    out: Path, settings: ReportConfig | None = None, eval_dirs: Sequence[Path] = ()
+    out: Path,
+    settings: ReportConfig | None = None,
+    eval_dirs: Sequence[Path] = (),
+    workers: int | None = None,
 ) -> Path:
-    """Write OUT/report/ from OUT/shards (module docstring); returns index.html's path."""
+    """Write OUT/report/ from OUT/shards (module docstring), the frames' pictures drawn by
+    `workers` processes (default: the core count); returns index.html's path."""
     settings = settings or ReportConfig()
     shards = out / "shards"
     files = list_shards(shards)
@@ -86,7 +91,7 @@ def write_report(
     if root.exists():
         shutil.rmtree(root)
     pictures = root / "frames" / "img"
-    frames = list(read_frames(files, pictures, settings))
+    frames = list(read_frames(files, pictures, settings, workers or os.cpu_count() or 1))
     entries = read_manifest(shards)
     neighbours = quarantine_neighbours(entries)
     ordered = gallery_order(frames, neighbours)
