@@ -9,6 +9,7 @@ shards themselves and of metrics.json; screenshots are not blank.
 from __future__ import annotations
 
 import json
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -21,7 +22,7 @@ from model.evaluation.report import FITS_ROW, NETWORK_ROW
 from pipeline.cli import main as pipeline_main
 from pipeline.io.manifest import QuarantineRecord, ShardEntry
 from pipeline.io.shards import list_shards
-from pipeline.report.frames import FrameSummary, ObjectSummary, read_frames
+from pipeline.report.frames import FrameSummary, ObjectSummary, draw_details, read_frames
 from pipeline.report.gallery import gallery_order, quarantine_neighbours
 from pipeline.report.html import esc, table
 from pipeline.report.settings import ReportConfig
@@ -165,16 +166,21 @@ def test_frames_beside_refusals_then_the_worst_anchored_come_first() -> None:
     assert order == ["1", "3", "5", "4", "0"]
 
 
-def test_worker_processes_draw_the_frames_one_process_draws(synthetic_shards, tmp_path) -> None:
+def test_worker_processes_draw_the_pictures_one_process_draws(synthetic_shards, tmp_path) -> None:
     files = list_shards(synthetic_shards)
     assert len(files) > 1  # else the processes have nothing to share
     drawn = {}
     for workers in (1, 2):
         folder = tmp_path / f"workers_{workers}"
-        frames = list(read_frames(files, folder, ReportConfig(), workers))
+        with ProcessPoolExecutor(workers) as pool:
+            frames = read_frames(files, folder, ReportConfig(), pool)
+            draw_details(files, frames[:2], folder, pool)
         pictures = {p.name: p.read_bytes() for p in folder.iterdir()}
-        drawn[workers] = ([(f.key, f.objects) for f in frames], pictures)
-    assert drawn[1] == drawn[2] and len(drawn[1][1]) == 3 * len(drawn[1][0])
+        drawn[workers] = ([(f.key, f.objects, sorted(f.pictures)) for f in frames], pictures)
+    frames, pictures = drawn[1]
+    assert drawn[2] == drawn[1]
+    assert {"bev", "thumbnail"} <= set(frames[0][2]) and "bev" not in frames[2][2]
+    assert sum(name.endswith("_bev.png") for name in pictures) == 2
 
 
 def test_text_is_escaped_in_tables() -> None:

@@ -5,15 +5,16 @@ Pictures of every frame (JPEG, for the web): a thumbnail (the left image with th
 2D boxes and projected 3D boxes over it, ReportConfig.thumbnail_width_px wide), and full size the
 boxes and disparity pictures of `make inspect`. The bird's-eye view and occupancy pictures, drawn
 by matplotlib at about a quarter of a second each, are drawn for the detail frames only
-(draw_details): the first of the gallery's order. The per-frame pictures are drawn a shard a task
-by worker processes (read_frames), in the shards' order whatever the worker count.
+(draw_details): the first of the gallery's order. Worker processes draw them (an executor passed
+in): the per-frame pictures a shard a task, in the shards' order whatever the worker count, and
+the detail pictures a frame a task.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Sequence
+from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -187,7 +188,7 @@ def draw_pictures(row: dict[str, Any], folder: Path, settings: ReportConfig) -> 
     return pictures
 
 
-def _frames_of_shard(path: Path, folder: Path, settings: ReportConfig) -> list[FrameSummary]:
+def frames_of_shard(path: Path, folder: Path, settings: ReportConfig) -> list[FrameSummary]:
     """Every row of one shard file, in row order: summarised, its pictures drawn into folder."""
     frames = []
     for batch in ds.dataset(path, format="parquet").to_batches(
@@ -201,20 +202,14 @@ def _frames_of_shard(path: Path, folder: Path, settings: ReportConfig) -> list[F
 
 
 def read_frames(
-    files: Sequence[Path], folder: Path, settings: ReportConfig, workers: int = 1
-) -> Iterator[FrameSummary]:
+    files: Sequence[Path], folder: Path, settings: ReportConfig, pool: Executor
+) -> list[FrameSummary]:
     """Every row of the shard files once, in file order: summarised, its pictures drawn; a shard
-    a task for `workers` processes when more than one (a worker holds one shard's rows, so the
-    memory stays a shard's whatever the set's size)."""
+    a task for the pool's processes (a worker holds one shard's rows, so the memory stays a
+    shard's whatever the set's size)."""
     folder.mkdir(parents=True, exist_ok=True)
-    of_shard = partial(_frames_of_shard, folder=folder, settings=settings)
-    if workers <= 1 or len(files) <= 1:
-        for path in files:
-            yield from of_shard(path)
-        return
-    with ProcessPoolExecutor(min(workers, len(files))) as pool:
-        for frames in pool.map(of_shard, files):
-            yield from frames
+    of_shard = partial(frames_of_shard, folder=folder, settings=settings)
+    return [frame for frames in pool.map(of_shard, files) for frame in frames]
 
 
 def _picture_size(path: Path) -> Picture:
@@ -224,27 +219,32 @@ def _picture_size(path: Path) -> Picture:
     return Picture(path, image.shape[1], image.shape[0])
 
 
-def draw_details(files: Sequence[Path], frames: Sequence[FrameSummary], folder: Path) -> None:
-    """The bird's-eye and occupancy pictures (pipeline.inspect) of these frames, added to their
-    pictures; their rows are read again in one filtered pass."""
-    by_key = {(f.split, f.frame_id): f for f in frames}
-    if not by_key:
-        return
-    ids = sorted({frame_id for _, frame_id in by_key})
+def detail_pictures(files: Sequence[Path], frame: FrameSummary, folder: Path) -> dict[str, Picture]:
+    """The bird's-eye and occupancy pictures (pipeline.inspect) of one frame, its row read again
+    in one filtered pass; the occupancy picture only where an object has RoI voxels."""
     dataset = ds.dataset(list(files), format="parquet")
-    wanted = ds.field("frame_id").isin(ids)
+    wanted = (ds.field("split") == frame.split) & (ds.field("frame_id") == frame.frame_id)
     rows = dataset.to_table(columns=list(PICTURE_COLUMNS), filter=wanted).to_pylist()
-    for row in rows:
-        frame = by_key.get((row["split"], row["frame_id"]))
-        if frame is None:
-            continue
-        disparity = decode_disparity_png(row["disparity_png"], f"{row['source']} disparity_png")
-        bev = folder / f"{frame.key}_bev.png"
-        birds_eye(row, disparity, bev)
-        frame.pictures["bev"] = _picture_size(bev)
-        index = densest_object(row)
-        if index is not None:
-            resolution = round(len(row["objects"][index]["disparity_roi"]) ** 0.5)
-            occupancy = folder / f"{frame.key}_occupancy.png"
-            occupancy_picture(row, resolution, index, occupancy)
-            frame.pictures["occupancy"] = _picture_size(occupancy)
+    if len(rows) != 1:
+        raise ValueError(f"{frame.key}: {len(rows)} shard rows hold this frame, not one")
+    row = rows[0]
+    disparity = decode_disparity_png(row["disparity_png"], f"{row['source']} disparity_png")
+    bev = folder / f"{frame.key}_bev.png"
+    birds_eye(row, disparity, bev)
+    pictures = {"bev": _picture_size(bev)}
+    index = densest_object(row)
+    if index is not None:
+        resolution = round(len(row["objects"][index]["disparity_roi"]) ** 0.5)
+        occupancy = folder / f"{frame.key}_occupancy.png"
+        occupancy_picture(row, resolution, index, occupancy)
+        pictures["occupancy"] = _picture_size(occupancy)
+    return pictures
+
+
+def draw_details(
+    files: Sequence[Path], frames: Sequence[FrameSummary], folder: Path, pool: Executor
+) -> None:
+    """detail_pictures of these frames, a frame a task for the pool, added to their pictures."""
+    draw = partial(detail_pictures, files, folder=folder)
+    for frame, pictures in zip(frames, pool.map(draw, frames), strict=True):
+        frame.pictures.update(pictures)

@@ -17,6 +17,7 @@ import json
 import os
 import shutil
 from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -80,8 +81,8 @@ def write_report(
     eval_dirs: Sequence[Path] = (),
     workers: int | None = None,
 ) -> Path:
-    """Write OUT/report/ from OUT/shards (module docstring), the frames' pictures drawn by
-    `workers` processes (default: the core count); returns index.html's path."""
+    """Write OUT/report/ from OUT/shards (module docstring), the pictures drawn by `workers`
+    processes (default: the core count); returns index.html's path."""
     settings = settings or ReportConfig()
     shards = out / "shards"
     files = list_shards(shards)
@@ -91,12 +92,16 @@ def write_report(
     if root.exists():
         shutil.rmtree(root)
     pictures = root / "frames" / "img"
-    frames = list(read_frames(files, pictures, settings, workers or os.cpu_count() or 1))
-    entries = read_manifest(shards)
-    neighbours = quarantine_neighbours(entries)
-    ordered = gallery_order(frames, neighbours)
-    draw_details(files, ordered[: settings.detail_frames], pictures)
-    stats, stats_files = write_stats(shards, root / "stats")
+    # One pool for every picture: the stats plots (submitted first, so one worker starts them
+    # while the others draw frames), the frames a shard a task, then the detail frames.
+    with ProcessPoolExecutor(max(1, workers or os.cpu_count() or 1)) as pool:
+        stats_job = pool.submit(write_stats, shards, root / "stats")
+        frames = read_frames(files, pictures, settings, pool)
+        entries = read_manifest(shards)
+        neighbours = quarantine_neighbours(entries)
+        ordered = gallery_order(frames, neighbours)
+        draw_details(files, ordered[: settings.detail_frames], pictures, pool)
+        stats, stats_files = stats_job.result()
     models = model_figures(eval_dirs, shards, root)
 
     index, labels = root / "index.html", root / "labels.html"
