@@ -174,7 +174,7 @@ def test_worker_processes_draw_the_pictures_one_process_draws(synthetic_shards, 
         folder = tmp_path / f"workers_{workers}"
         with ProcessPoolExecutor(workers) as pool:
             frames = read_frames(files, folder, ReportConfig(), pool)
-            draw_details(files, frames[:2], folder, pool)
+            draw_details(frames[:2], folder, pool)
         pictures = {p.name: p.read_bytes() for p in folder.iterdir()}
         drawn[workers] = ([(f.key, f.objects, sorted(f.pictures)) for f in frames], pictures)
     frames, pictures = drawn[1]

@@ -95,6 +95,8 @@ class FrameSummary:
     height: int
     objects: list[ObjectSummary]
     pictures: dict[str, Picture] = field(default_factory=dict)
+    #: The shard file holding the frame's row (None for a summary not read from a shard).
+    shard: Path | None = None
 
     @property
     def key(self) -> str:
@@ -196,7 +198,7 @@ def frames_of_shard(path: Path, folder: Path, settings: ReportConfig) -> list[Fr
     ):
         for row in batch.to_pylist():
             summary = summarise(row)
-            summary.pictures = draw_pictures(row, folder, settings)
+            summary.pictures, summary.shard = draw_pictures(row, folder, settings), path
             frames.append(summary)
     return frames
 
@@ -219,14 +221,16 @@ def _picture_size(path: Path) -> Picture:
     return Picture(path, image.shape[1], image.shape[0])
 
 
-def detail_pictures(files: Sequence[Path], frame: FrameSummary, folder: Path) -> dict[str, Picture]:
+def detail_pictures(frame: FrameSummary, folder: Path) -> dict[str, Picture]:
     """The bird's-eye and occupancy pictures (pipeline.inspect) of one frame, its row read again
-    in one filtered pass; the occupancy picture only where an object has RoI voxels."""
-    dataset = ds.dataset(list(files), format="parquet")
+    from its shard; the occupancy picture only where an object has RoI voxels."""
+    if frame.shard is None:
+        raise ValueError(f"{frame.key}: the summary names no shard to read its row from")
     wanted = (ds.field("split") == frame.split) & (ds.field("frame_id") == frame.frame_id)
+    dataset = ds.dataset(frame.shard, format="parquet")
     rows = dataset.to_table(columns=list(PICTURE_COLUMNS), filter=wanted).to_pylist()
     if len(rows) != 1:
-        raise ValueError(f"{frame.key}: {len(rows)} shard rows hold this frame, not one")
+        raise ValueError(f"{frame.shard}: {len(rows)} rows hold frame {frame.key}, not one")
     row = rows[0]
     disparity = decode_disparity_png(row["disparity_png"], f"{row['source']} disparity_png")
     bev = folder / f"{frame.key}_bev.png"
@@ -241,10 +245,8 @@ def detail_pictures(files: Sequence[Path], frame: FrameSummary, folder: Path) ->
     return pictures
 
 
-def draw_details(
-    files: Sequence[Path], frames: Sequence[FrameSummary], folder: Path, pool: Executor
-) -> None:
+def draw_details(frames: Sequence[FrameSummary], folder: Path, pool: Executor) -> None:
     """detail_pictures of these frames, a frame a task for the pool, added to their pictures."""
-    draw = partial(detail_pictures, files, folder=folder)
+    draw = partial(detail_pictures, folder=folder)
     for frame, pictures in zip(frames, pool.map(draw, frames), strict=True):
         frame.pictures.update(pictures)

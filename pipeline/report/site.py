@@ -100,7 +100,7 @@ def write_report(
         entries = read_manifest(shards)
         neighbours = quarantine_neighbours(entries)
         ordered = gallery_order(frames, neighbours)
-        draw_details(files, ordered[: settings.detail_frames], pictures, pool)
+        draw_details(ordered[: settings.detail_frames], pictures, pool)
         stats, stats_files = stats_job.result()
     models = model_figures(eval_dirs, shards, root)
 
